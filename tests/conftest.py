@@ -6,6 +6,12 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
+
+# Small tensors on a shared 2-core host: one intra-op thread per test process is
+# several times faster than two (thread hand-off dominates), and CI runs two
+# processes with pytest-xdist anyway.
+torch.set_num_threads(1)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("OMG_SHARED", REPO_ROOT.parent / "shared"))

@@ -1,0 +1,180 @@
+"""Adapters: what a modality plugin's ``build_adapter()`` returns.
+
+- :class:`FiLMAdapter` / :class:`AdaLNAdapter` turn per-frame features [B,H,Din] into a
+  :class:`~omg_core.model.conditioning.FrameModulation`. Their last linear layer is
+  zero-initialized, so a freshly added adapter emits all-zero parameters, which the
+  backbone applies as the exact identity: adding a modality leaves a trained model's
+  output bit-identical until the adapter has trained.
+- :class:`ContextProjector` maps a context modality's encoder output [B,N,Din] to
+  :class:`~omg_core.model.conditioning.ContextTokens` of the backbone's width, with an
+  optional learnable non-negative gate on their attention weight.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar, TypeVar
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from omg_core.errors import ConfigError
+from omg_core.model.conditioning import (
+    ADALN_CHUNKS,
+    FILM_CHUNKS,
+    ContextTokens,
+    FrameModulation,
+    ModelInputError,
+)
+
+__all__ = ["AdaLNAdapter", "ContextProjector", "FiLMAdapter", "FrameAdapter", "zero_module"]
+
+ModuleT = TypeVar("ModuleT", bound=nn.Module)
+
+
+def zero_module(module: ModuleT) -> ModuleT:
+    """Set every parameter of ``module`` to zero in place and return it (ControlNet-style zero-init)."""
+    with torch.no_grad():
+        for param in module.parameters():
+            param.zero_()
+    return module
+
+
+def _shape(tensor: Tensor) -> str:
+    return "[" + ",".join(str(size) for size in tensor.shape) + "]"
+
+
+def _check_positive(name: str, value: int | None) -> None:
+    if value is not None and (not isinstance(value, int) or value <= 0):
+        raise ConfigError(f"{name}: expected a positive integer, got {value!r}")
+
+
+def _expand_mask(owner: str, mask: Tensor, batch: int, length: int) -> Tensor:
+    """A [B] (per sample) or [B,T] (per frame/token) bool mask as [B,T]."""
+    if mask.dtype != torch.bool:
+        raise ModelInputError(f"{owner} mask: expected bool (True = valid), got dtype {mask.dtype}")
+    if mask.dim() == 1 and mask.shape[0] == batch:
+        return mask[:, None].expand(batch, length)  # [B] -> [B,T]
+    if mask.dim() == 2 and tuple(mask.shape) == (batch, length):
+        return mask
+    raise ModelInputError(f"{owner} mask: expected [{batch}] or [{batch},{length}], got {_shape(mask)}")
+
+
+class FrameAdapter(nn.Module):
+    """Per-frame MLP -> per-layer modulation params; base of :class:`FiLMAdapter` and :class:`AdaLNAdapter`.
+
+    features [B,H,in_dim] -> [optional LayerNorm] -> Linear(in_dim, mlp_hidden) -> GELU
+    -> Linear(mlp_hidden, num_layers * k * hidden_dim)  (zero-initialized)
+    -> params [B, num_layers, H, k * hidden_dim],  k = 2 (FiLM) or 6 (AdaLN).
+
+    Args:
+        in_dim: per-frame feature size of the modality (e.g. 35 for audio, 18 for Pico).
+        hidden_dim: the backbone's width D (``model.config.hidden_dim``).
+        num_layers: the backbone's depth (``model.config.num_layers``); one set of params per block.
+        mlp_hidden: width of the MLP's hidden layer (default: ``hidden_dim``).
+        input_norm: LayerNorm over each frame's features first (the paper does so for audio).
+    """
+
+    kind: ClassVar[str]
+    num_chunks: ClassVar[int]
+
+    def __init__(
+        self,
+        in_dim: int,
+        hidden_dim: int,
+        num_layers: int,
+        mlp_hidden: int | None = None,
+        *,
+        input_norm: bool = False,
+    ) -> None:
+        super().__init__()
+        for name, value in (("in_dim", in_dim), ("hidden_dim", hidden_dim), ("num_layers", num_layers)):
+            _check_positive(f"{type(self).__name__}.{name}", value)
+        _check_positive(f"{type(self).__name__}.mlp_hidden", mlp_hidden)
+        self.in_dim = in_dim
+        self.hidden_dim = hidden_dim
+        self.num_layers = num_layers
+        mlp_hidden = hidden_dim if mlp_hidden is None else mlp_hidden
+        self.input_norm = nn.LayerNorm(in_dim) if input_norm else None
+        self.fc1 = nn.Linear(in_dim, mlp_hidden)
+        self.fc2 = nn.Linear(mlp_hidden, num_layers * self.num_chunks * hidden_dim)
+        nn.init.xavier_uniform_(self.fc1.weight)
+        nn.init.zeros_(self.fc1.bias)
+        zero_module(self.fc2)
+
+    def forward(self, features: Tensor, mask: Tensor) -> FrameModulation:
+        """features [B,H,in_dim], mask [B,H] or [B] bool -> FrameModulation with params [B,layers,H,k*D]."""
+        name = type(self).__name__
+        if features.dim() != 3 or features.shape[2] != self.in_dim:
+            raise ModelInputError(f"{name}: expected features [B,H,{self.in_dim}], got {_shape(features)}")
+        batch, frames, _ = features.shape
+        mask = _expand_mask(name, mask, batch, frames)
+        # Padded frames may hold anything (even NaN); zero them so neither the output nor the
+        # weight gradient (x^T·g, where 0·NaN = NaN) sees them.
+        x = torch.where(mask[..., None], features, 0.0)  # mask [B,H] -> [B,H,1]
+        if self.input_norm is not None:
+            x = self.input_norm(x)
+        params = self.fc2(F.gelu(self.fc1(x)))  # [B,H,layers*k*D]
+        params = params.view(batch, frames, self.num_layers, self.num_chunks * self.hidden_dim)  # [B,H,layers*k*D] -> [B,H,layers,k*D]
+        params = params.transpose(1, 2)  # [B,H,layers,k*D] -> [B,layers,H,k*D]
+        return FrameModulation(kind=self.kind, params=params, mask=mask)  # type: ignore[arg-type]
+
+
+class FiLMAdapter(FrameAdapter):
+    """Zero-init per-layer FiLM: params (scale, shift), applied as h <- h·(1+scale)+shift at each block's start."""
+
+    kind: ClassVar[str] = "film"
+    num_chunks: ClassVar[int] = FILM_CHUNKS
+
+
+class AdaLNAdapter(FrameAdapter):
+    """Zero-init per-layer AdaLN: (shift, scale, gate) for self-attention and for the MLP of every block."""
+
+    kind: ClassVar[str] = "adaln"
+    num_chunks: ClassVar[int] = ADALN_CHUNKS
+
+
+class ContextProjector(nn.Module):
+    """Encoder output [B,N,in_dim] -> ContextTokens [B,N,hidden_dim] for cross-attention.
+
+    Linear to the backbone width, then optionally LayerNorm (so tokens of any encoder enter
+    at a comparable scale). With ``gate_init`` set, a learnable gate = exp(log_gate) > 0
+    scales the tokens' unnormalized attention weights; parametrizing its log keeps it
+    non-negative and makes the backbone's log(gate) bias exactly the learned parameter.
+    The paper uses gate_init = 0.05 for vision; ``None`` means no gate (weight 1, fixed).
+    """
+
+    def __init__(self, in_dim: int, hidden_dim: int, gate_init: float | None = None, *, norm: bool = False) -> None:
+        super().__init__()
+        _check_positive("ContextProjector.in_dim", in_dim)
+        _check_positive("ContextProjector.hidden_dim", hidden_dim)
+        if gate_init is not None and not (math.isfinite(gate_init) and gate_init > 0):
+            raise ConfigError(
+                f"ContextProjector.gate_init: expected a finite value > 0 (or None for no gate), got {gate_init!r}"
+            )
+        self.in_dim = in_dim
+        self.hidden_dim = hidden_dim
+        self.proj = nn.Linear(in_dim, hidden_dim)
+        nn.init.xavier_uniform_(self.proj.weight)
+        nn.init.zeros_(self.proj.bias)
+        self.norm = nn.LayerNorm(hidden_dim) if norm else None
+        self.log_gate = None if gate_init is None else nn.Parameter(torch.tensor(math.log(gate_init)))
+
+    @property
+    def gate(self) -> Tensor | None:
+        """The current gate (a scalar tensor > 0), or None without a gate."""
+        return None if self.log_gate is None else self.log_gate.exp()
+
+    def forward(self, features: Tensor, mask: Tensor) -> ContextTokens:
+        """features [B,N,in_dim], mask [B,N] or [B] bool -> ContextTokens(tokens [B,N,D], mask [B,N], gate)."""
+        if features.dim() != 3 or features.shape[2] != self.in_dim:
+            raise ModelInputError(f"ContextProjector: expected features [B,N,{self.in_dim}], got {_shape(features)}")
+        batch, length, _ = features.shape
+        mask = _expand_mask("ContextProjector", mask, batch, length)
+        # mask [B,N] -> [B,N,1]; masked tokens may hold anything (padding, even NaN).
+        x = torch.where(mask[..., None], features, 0.0)
+        tokens = self.proj(x)  # [B,N,D]
+        if self.norm is not None:
+            tokens = self.norm(tokens)
+        return ContextTokens(tokens=tokens, mask=mask, gate=self.gate)
