@@ -27,6 +27,8 @@ app = typer.Typer(
 COMMAND_MODULES: list[str] = [
     "omg_core.cli.motion",
     "omg_core.cli.plugins",
+    "omg_core.cli.track",
+    "omg_core.cli.render",
 ]
 
 

@@ -1,0 +1,238 @@
+"""Checkpoint directories: ``save_pretrained`` / ``load_pretrained`` for :class:`OMGDenoiser`.
+
+Layout (no pickle anywhere)::
+
+    config.json                   CheckpointConfig (omg version, preset, backbone config, modality configs)
+    model.safetensors             the MotionDiT backbone
+    normalizer.safetensors        feature mean/std (optional but written by every trainer)
+    modalities/<name>.safetensors one file per plugin: its encoder + adapter (ModalityModule state)
+
+Writes are atomic: everything goes to a temporary sibling directory that
+replaces the target in one rename, so an interrupted save never leaves a
+half-written checkpoint under the target name. Loading validates the config
+against the registry and every tensor's name and shape against the model the
+config describes, and reports all mismatches at once.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from omg_core._version import __version__
+from omg_core.errors import CheckpointError, OMGError
+from omg_core.model.config import PRESETS, MotionDiTConfig
+from omg_core.model.denoiser import OMGDenoiser
+from omg_core.motion.normalizer import Normalizer
+from omg_core.plugins.manager import AnyModalityConfig
+
+__all__ = [
+    "CONFIG_NAME",
+    "MODEL_WEIGHTS_NAME",
+    "NORMALIZER_NAME",
+    "MODALITY_DIR",
+    "CheckpointConfig",
+    "save_pretrained",
+    "load_pretrained",
+    "resolve_checkpoint_dir",
+]
+
+CONFIG_NAME = "config.json"
+MODEL_WEIGHTS_NAME = "model.safetensors"
+NORMALIZER_NAME = "normalizer.safetensors"
+MODALITY_DIR = "modalities"
+FORMAT_VERSION = 1
+
+
+class CheckpointConfig(BaseModel):
+    """The ``config.json`` of a checkpoint directory."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format: Literal["omg-checkpoint"] = "omg-checkpoint"
+    format_version: int = Field(FORMAT_VERSION, ge=1, description="Layout version of the checkpoint directory.")
+    omg_version: str = Field(__version__, description="omg version that wrote the checkpoint.")
+    preset: str | None = Field(None, description="Backbone preset the config was derived from, if any.")
+    backbone: MotionDiTConfig
+    modalities: list[AnyModalityConfig] = Field(default_factory=list)
+    fps: float = Field(30.0, gt=0, description="Motion frame rate the model was trained at.")
+    has_normalizer: bool = False
+    metadata: dict[str, Any] = Field(default_factory=dict, description="Free-form: training run, data, metrics.")
+
+
+def _preset_of(config: MotionDiTConfig) -> str | None:
+    for name, preset in PRESETS.items():
+        if MotionDiTConfig.from_preset(name) == config:
+            return name
+    return None
+
+
+def _state_for_saving(module: nn.Module) -> dict[str, torch.Tensor]:
+    # safetensors refuses shared / non-contiguous storage; clone keeps each tensor standalone.
+    return {key: value.detach().to("cpu").contiguous().clone() for key, value in module.state_dict().items()}
+
+
+def save_pretrained(
+    model: OMGDenoiser,
+    directory: str | os.PathLike,
+    *,
+    normalizer: Normalizer | None = None,
+    fps: float = 30.0,
+    metadata: dict[str, Any] | None = None,
+) -> Path:
+    """Write ``model`` (and its normalizer) as a checkpoint directory, atomically; returns its path."""
+    target = Path(directory)
+    config = CheckpointConfig(
+        preset=_preset_of(model.config),
+        backbone=model.config,
+        modalities=list(model.modality_configs.values()),
+        fps=fps,
+        has_normalizer=normalizer is not None,
+        metadata=metadata or {},
+    )
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
+    try:
+        (staging / CONFIG_NAME).write_text(config.model_dump_json(indent=2) + "\n")
+        save_file(_state_for_saving(model.backbone), staging / MODEL_WEIGHTS_NAME, metadata={"omg_version": __version__})
+        if normalizer is not None:
+            normalizer.save(staging / NORMALIZER_NAME)
+        (staging / MODALITY_DIR).mkdir()
+        for name, module in model.modality_modules.items():
+            save_file(_state_for_saving(module), staging / MODALITY_DIR / f"{name}.safetensors")
+        _replace_directory(staging, target)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return target
+
+
+def _replace_directory(staging: Path, target: Path) -> None:
+    """Move ``staging`` to ``target``; an existing target is swapped out, then removed."""
+    if target.exists():
+        if not (target / CONFIG_NAME).exists() and any(target.iterdir()):
+            raise CheckpointError(
+                f"{target}: exists and is not an omg checkpoint directory (no {CONFIG_NAME}); refusing to replace it"
+            )
+        retired = target.with_name(f".{target.name}.old-{os.getpid()}")
+        os.replace(target, retired)
+        os.replace(staging, target)
+        shutil.rmtree(retired, ignore_errors=True)
+    else:
+        os.replace(staging, target)
+
+
+def resolve_checkpoint_dir(path_or_id: str | os.PathLike) -> Path:
+    """A local checkpoint directory, or a Hugging Face hub repo id resolved through the local cache.
+
+    With ``HF_HUB_OFFLINE=1`` only already-cached snapshots are used; nothing is downloaded.
+    """
+    path = Path(path_or_id)
+    if path.exists():
+        if not path.is_dir():
+            raise CheckpointError(f"{path}: a checkpoint is a directory (with {CONFIG_NAME}), got a file")
+        return path
+    text = str(path_or_id)
+    looks_like_repo_id = text.count("/") == 1 and not text.startswith((".", "/", "~"))
+    if not looks_like_repo_id:
+        raise CheckpointError(f"{text}: no such checkpoint directory")
+    try:
+        from huggingface_hub import snapshot_download
+
+        offline = os.environ.get("HF_HUB_OFFLINE", "").lower() in {"1", "true", "yes", "on"}
+        return Path(snapshot_download(repo_id=text, local_files_only=offline))
+    except Exception as exc:  # network, auth, unknown repo, offline cache miss
+        raise CheckpointError(
+            f"{text}: not a local directory, and fetching it as a Hugging Face hub repo failed "
+            f"({type(exc).__name__}: {exc})"
+        ) from exc
+
+
+def read_checkpoint_config(directory: Path) -> CheckpointConfig:
+    config_path = directory / CONFIG_NAME
+    if not config_path.is_file():
+        raise CheckpointError(f"{directory}: missing {CONFIG_NAME} (not an omg checkpoint, or a partial save)")
+    try:
+        raw = json.loads(config_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{config_path}: unreadable JSON ({exc})") from exc
+    if isinstance(raw, dict) and raw.get("format_version", FORMAT_VERSION) > FORMAT_VERSION:
+        raise CheckpointError(
+            f"{config_path}: format_version {raw['format_version']} is newer than this omg ({__version__}) "
+            f"supports ({FORMAT_VERSION}); upgrade omg"
+        )
+    try:
+        return CheckpointConfig.model_validate(raw)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc']) or '(root)'}: {err['msg']}" for err in exc.errors()
+        )
+        raise CheckpointError(f"{config_path}: invalid checkpoint config: {problems}") from exc
+    except OMGError as exc:  # e.g. a modality whose plugin is not installed
+        raise CheckpointError(f"{config_path}: {exc}") from exc
+
+
+def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise CheckpointError(f"{path}: missing weights file")
+    try:
+        return load_file(path)
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: unreadable or truncated safetensors file ({exc})") from exc
+
+
+def _load_into(module: nn.Module, path: Path) -> None:
+    tensors = _load_tensors(path)
+    expected = module.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    mismatched = [
+        f"{key}: file {list(tensors[key].shape)} vs model {list(expected[key].shape)}"
+        for key in sorted(set(expected) & set(tensors))
+        if tensors[key].shape != expected[key].shape
+    ]
+    if missing or unexpected or mismatched:
+        parts = []
+        for label, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", mismatched)):
+            if items:
+                shown = ", ".join(items[:8]) + (f", … ({len(items)} in all)" if len(items) > 8 else "")
+                parts.append(f"{label}: {shown}")
+        raise CheckpointError(f"{path}: weights do not match the config ({'; '.join(parts)})")
+    non_finite = [key for key, value in tensors.items() if value.is_floating_point() and not torch.isfinite(value).all()]
+    if non_finite:
+        raise CheckpointError(f"{path}: non-finite values in {', '.join(non_finite[:8])}")
+    module.load_state_dict(tensors, strict=True)
+
+
+def load_pretrained(
+    path_or_id: str | os.PathLike, *, device: torch.device | str = "cpu"
+) -> tuple[OMGDenoiser, Normalizer | None, CheckpointConfig]:
+    """Load a checkpoint directory (or hub id): the model in eval mode, its normalizer, its config."""
+    directory = resolve_checkpoint_dir(path_or_id)
+    config = read_checkpoint_config(directory)
+    model = OMGDenoiser(config.backbone, config.modalities)
+    _load_into(model.backbone, directory / MODEL_WEIGHTS_NAME)
+    for name, module in model.modality_modules.items():
+        _load_into(module, directory / MODALITY_DIR / f"{name}.safetensors")
+    normalizer = None
+    if config.has_normalizer:
+        try:
+            normalizer = Normalizer.load(directory / NORMALIZER_NAME, num_channels=config.backbone.feature_dim)
+        except CheckpointError:
+            raise
+        except OMGError as exc:
+            raise CheckpointError(f"{directory / NORMALIZER_NAME}: {exc}") from exc
+    model.to(device).eval()
+    if normalizer is not None:
+        normalizer.to(device)
+    return model, normalizer, config

@@ -1,0 +1,351 @@
+"""Per-channel feature normalization ``x̄ = (x − μ) / max(σ, σ_min)``.
+
+The paper (app. "Normalization") normalizes every channel of the 125-D
+canonical features with training-split statistics and clamps σ by a small
+positive minimum. :class:`FeatureStatsAccumulator` computes μ and σ in one
+streaming pass (Chan et al.'s parallel update in float64, so datasets much
+larger than memory and very long sums stay exact); :class:`Normalizer` holds
+them as module buffers and is saved as ``normalizer.safetensors``.
+
+Choice of the σ floor (:data:`DEFAULT_STD_FLOOR` = 1e-2): every channel is a
+length in m or an angle in rad (or a 6D rotation entry, unitless in [-1, 1]).
+A channel that varies by less than 1 cm / 0.6° in the training data carries
+no usable signal, and dividing by its tiny σ would amplify sampling noise of
+the unit-variance diffusion output by up to 1/σ when denormalized. With the
+floor, such a channel's unit of normalized error is at most 1 cm / 0.6°. The
+official OMG statistics' smallest σ is 0.039, so the floor never changes them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save as safetensors_save
+from torch import Tensor, nn
+
+from omg_core._version import __version__
+from omg_core.errors import CheckpointError, ConfigError, MotionFormatError
+from omg_core.motion.io import atomic_write
+
+__all__ = [
+    "DEFAULT_STD_FLOOR",
+    "OFFICIAL_FEATURE_LAYOUT",
+    "OFFICIAL_FEATURE_DIM",
+    "FeatureStatsAccumulator",
+    "Normalizer",
+]
+
+DEFAULT_STD_FLOOR = 1e-2
+# 'feature' of ../shared/g1/stats/g1_125d_stats.json: root pos 3 + root rot6d 6 + joints 29 + 29 links × 3.
+OFFICIAL_FEATURE_LAYOUT = "root_pos_local+root_rot_local_rot6d_6+joint_dof_29+body_link_pos_local_29x3"
+OFFICIAL_FEATURE_DIM = 125
+_FORMAT_TAG = "omg-normalizer"
+
+ArrayLike = Tensor | np.ndarray
+
+
+def _as_float64_rows(batch: ArrayLike) -> np.ndarray:
+    """Any (..., C) array/tensor -> (N, C) float64 numpy."""
+    if isinstance(batch, Tensor):
+        array = batch.detach().to("cpu", torch.float64).numpy()
+    else:
+        array = np.asarray(batch, dtype=np.float64)
+    if array.ndim == 0:
+        raise MotionFormatError("features must have shape (..., C), got a scalar")
+    return array.reshape(-1, array.shape[-1])  # (..., C) -> (N, C)
+
+
+class FeatureStatsAccumulator:
+    """Streaming per-channel mean and (population) standard deviation.
+
+    Feed batches of shape (..., C) with :meth:`update`; shards computed
+    separately combine with :meth:`merge`. Accumulates count, mean and the
+    sum of squared deviations (M2) in float64 with Chan's pairwise update,
+    which stays accurate where naive ``Σx²`` sums cancel catastrophically.
+    """
+
+    def __init__(self, num_channels: int | None = None) -> None:
+        self.num_channels = num_channels
+        self.count = 0
+        self._mean: np.ndarray | None = None
+        self._m2: np.ndarray | None = None
+
+    def update(self, batch: ArrayLike) -> FeatureStatsAccumulator:
+        """Add every frame of ``batch`` (..., C); non-finite values are an error."""
+        rows = _as_float64_rows(batch)
+        if self.num_channels is None:
+            self.num_channels = rows.shape[1]
+        if rows.shape[1] != self.num_channels:
+            raise MotionFormatError(f"features must have {self.num_channels} channels, got shape {tuple(rows.shape)}")
+        if rows.shape[0] == 0:
+            return self
+        finite = np.isfinite(rows)
+        if not finite.all():
+            row, channel = (int(i[0]) for i in np.nonzero(~finite))
+            raise MotionFormatError(
+                f"non-finite feature value {rows[row, channel]} at row {row} (of this batch), channel {channel}"
+            )
+        batch_count = rows.shape[0]
+        batch_mean = rows.mean(axis=0)
+        batch_m2 = ((rows - batch_mean) ** 2).sum(axis=0)
+        self._combine(batch_count, batch_mean, batch_m2)
+        return self
+
+    def merge(self, other: FeatureStatsAccumulator) -> FeatureStatsAccumulator:
+        """Fold another accumulator's data into this one."""
+        if other.count == 0:
+            return self
+        if self.num_channels is not None and other.num_channels != self.num_channels:
+            raise MotionFormatError(
+                f"cannot merge statistics of {other.num_channels} channels into {self.num_channels}"
+            )
+        self.num_channels = other.num_channels
+        assert other._mean is not None and other._m2 is not None
+        self._combine(other.count, other._mean, other._m2)
+        return self
+
+    def _combine(self, count: int, mean: np.ndarray, m2: np.ndarray) -> None:
+        if self.count == 0 or self._mean is None or self._m2 is None:
+            self.count, self._mean, self._m2 = count, mean.copy(), m2.copy()
+            return
+        total = self.count + count
+        delta = mean - self._mean
+        self._mean = self._mean + delta * (count / total)
+        self._m2 = self._m2 + m2 + delta * delta * (self.count * count / total)
+        self.count = total
+
+    def _require_data(self) -> None:
+        if self.count == 0:
+            raise MotionFormatError("no feature frames were accumulated; statistics are undefined")
+
+    @property
+    def mean(self) -> np.ndarray:
+        """(C,) float64 mean."""
+        self._require_data()
+        assert self._mean is not None
+        return self._mean.copy()
+
+    @property
+    def var(self) -> np.ndarray:
+        """(C,) float64 population variance (divides by N: it describes the data, not a sample)."""
+        self._require_data()
+        assert self._m2 is not None
+        return self._m2 / self.count
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.var)
+
+    def to_normalizer(self, std_floor: float = DEFAULT_STD_FLOOR) -> Normalizer:
+        return Normalizer(self.mean, self.std, std_floor=std_floor, count=self.count)
+
+
+class Normalizer(nn.Module):
+    """Per-channel ``(x − μ) / σ`` with ``σ = max(σ_data, std_floor)``.
+
+    ``mean`` and ``std`` are float32 buffers of shape (C,); :meth:`normalize`
+    and :meth:`denormalize` accept any (..., C) floating tensor and compute on
+    its device and dtype. ``std`` holds the floored σ; ``raw_std`` the data's.
+    """
+
+    mean: Tensor
+    std: Tensor
+    raw_std: Tensor
+
+    def __init__(
+        self,
+        mean: ArrayLike | Iterable[float],
+        std: ArrayLike | Iterable[float],
+        *,
+        std_floor: float = DEFAULT_STD_FLOOR,
+        count: int | None = None,
+    ) -> None:
+        super().__init__()
+        if not (isinstance(std_floor, (int, float)) and math.isfinite(std_floor) and std_floor > 0):
+            raise ConfigError(f"std_floor must be a positive number, got {std_floor!r}")
+        mean_t = torch.as_tensor(np.asarray(mean, dtype=np.float64))
+        std_t = torch.as_tensor(np.asarray(std, dtype=np.float64))
+        if mean_t.ndim != 1 or mean_t.shape != std_t.shape or mean_t.numel() == 0:
+            raise ConfigError(
+                f"mean and std must be non-empty vectors of equal length, got {tuple(mean_t.shape)} "
+                f"and {tuple(std_t.shape)}"
+            )
+        if not (torch.isfinite(mean_t).all() and torch.isfinite(std_t).all()) or (std_t < 0).any():
+            raise ConfigError("mean must be finite and std finite and >= 0")
+        self.std_floor = float(std_floor)
+        self.count = count
+        self.register_buffer("mean", mean_t.to(torch.float32))
+        self.register_buffer("raw_std", std_t.to(torch.float32))
+        self.register_buffer("std", std_t.clamp_min(self.std_floor).to(torch.float32))
+
+    # ----------------------------------------------------------------- construction
+
+    @classmethod
+    def from_data(
+        cls, data: ArrayLike | Iterable[ArrayLike], *, std_floor: float = DEFAULT_STD_FLOOR
+    ) -> Normalizer:
+        """Statistics of one (..., C) array/tensor, or of an iterable of them (streamed)."""
+        accumulator = FeatureStatsAccumulator()
+        if isinstance(data, (Tensor, np.ndarray)):
+            accumulator.update(data)
+        else:
+            for batch in data:
+                accumulator.update(batch)
+        return accumulator.to_normalizer(std_floor)
+
+    @classmethod
+    def from_official_stats(cls, path: str | Path, *, std_floor: float = DEFAULT_STD_FLOOR) -> Normalizer:
+        """Load the official OMG ``g1_125d_stats.json`` (``feature``, ``mean``, ``std``, ``count``)."""
+        path = Path(path)
+        try:
+            stats = json.loads(path.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise CheckpointError(f"{path}: cannot read normalization stats: {exc.strerror or exc}") from exc
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise CheckpointError(f"{path}: not a JSON file ({exc})") from exc
+        if not isinstance(stats, dict):
+            raise CheckpointError(f"{path}: expected a JSON object with 'feature', 'mean', 'std'")
+        feature = stats.get("feature")
+        if feature != OFFICIAL_FEATURE_LAYOUT:
+            raise CheckpointError(
+                f"{path}: field 'feature' is {feature!r}, expected {OFFICIAL_FEATURE_LAYOUT!r} "
+                "(the 125-D OMG feature layout)"
+            )
+        arrays = {}
+        for key in ("mean", "std"):
+            value = stats.get(key)
+            try:
+                array = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                array = np.empty(0)
+            if array.shape != (OFFICIAL_FEATURE_DIM,):
+                raise CheckpointError(
+                    f"{path}: field {key!r} must be a list of {OFFICIAL_FEATURE_DIM} numbers, "
+                    f"got shape {array.shape if value is not None else 'missing'}"
+                )
+            if not np.isfinite(array).all():
+                index = int(np.flatnonzero(~np.isfinite(array))[0])
+                raise CheckpointError(f"{path}: field {key!r}[{index}] is {array[index]}, expected a finite number")
+            arrays[key] = array
+        if (arrays["std"] <= 0).any():
+            index = int(np.flatnonzero(arrays["std"] <= 0)[0])
+            raise CheckpointError(f"{path}: field 'std'[{index}] is {arrays['std'][index]}, expected > 0")
+        count = stats.get("count")
+        return cls(
+            arrays["mean"],
+            arrays["std"],
+            std_floor=std_floor,
+            count=int(count) if isinstance(count, int) else None,
+        )
+
+    # ----------------------------------------------------------------- maths
+
+    @property
+    def num_channels(self) -> int:
+        return int(self.mean.shape[0])
+
+    @property
+    def floored_channels(self) -> list[int]:
+        """Channels whose data σ was below ``std_floor`` (their σ was raised to it)."""
+        return torch.nonzero(self.raw_std < self.std_floor).flatten().tolist()
+
+    def _stats_like(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        if not isinstance(x, Tensor):
+            raise TypeError(f"expected a torch.Tensor, got {type(x).__name__}")
+        if not x.is_floating_point():
+            raise MotionFormatError(f"features must be floating point, got dtype {x.dtype}")
+        if x.ndim == 0 or x.shape[-1] != self.num_channels:
+            raise MotionFormatError(f"features must have shape (..., {self.num_channels}), got {tuple(x.shape)}")
+        return self.mean.to(device=x.device, dtype=x.dtype), self.std.to(device=x.device, dtype=x.dtype)
+
+    def normalize(self, x: Tensor) -> Tensor:
+        """(..., C) raw features -> normalized features (same shape, device, dtype)."""
+        mean, std = self._stats_like(x)
+        return (x - mean) / std
+
+    def denormalize(self, x: Tensor) -> Tensor:
+        """(..., C) normalized features -> raw features."""
+        mean, std = self._stats_like(x)
+        return x * std + mean
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.normalize(x)
+
+    def extra_repr(self) -> str:
+        return f"num_channels={self.num_channels}, std_floor={self.std_floor:g}, count={self.count}"
+
+    # ----------------------------------------------------------------- files
+
+    def save(self, path: str | Path) -> Path:
+        """Write ``mean``, ``std``, ``raw_std`` and the floor to a safetensors file atomically."""
+        path = Path(path)
+        tensors = {
+            "mean": self.mean.detach().to("cpu", torch.float32).contiguous(),
+            "std": self.std.detach().to("cpu", torch.float32).contiguous(),
+            "raw_std": self.raw_std.detach().to("cpu", torch.float32).contiguous(),
+        }
+        metadata = {
+            "format": _FORMAT_TAG,
+            "std_floor": repr(self.std_floor),
+            "omg_version": __version__,
+        }
+        if self.count is not None:
+            metadata["count"] = str(self.count)
+        payload = safetensors_save(tensors, metadata=metadata)
+        with atomic_write(path) as handle:
+            handle.write(payload)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, *, num_channels: int | None = None) -> Normalizer:
+        """Read a file written by :meth:`save`; ``num_channels`` checks the expected C."""
+        path = Path(path)
+        if not path.is_file():
+            raise CheckpointError(f"{path}: normalizer file not found")
+        try:
+            with safe_open(str(path), framework="pt") as handle:
+                metadata: dict[str, Any] = handle.metadata() or {}
+                tensors = {key: handle.get_tensor(key) for key in handle.keys()}
+        except (SafetensorError, OSError, ValueError) as exc:
+            raise CheckpointError(f"{path}: not a readable safetensors file ({exc})") from exc
+        if metadata.get("format") != _FORMAT_TAG:
+            raise CheckpointError(
+                f"{path}: metadata 'format' is {metadata.get('format')!r}, expected {_FORMAT_TAG!r} "
+                "(not a normalizer file)"
+            )
+        missing = [key for key in ("mean", "std", "raw_std") if key not in tensors]
+        if missing:
+            raise CheckpointError(f"{path}: missing tensors {missing} (found {sorted(tensors)})")
+        mean, std, raw_std = tensors["mean"], tensors["std"], tensors["raw_std"]
+        expected = (num_channels,) if num_channels is not None else (mean.numel(),)
+        for key, tensor in (("mean", mean), ("std", std), ("raw_std", raw_std)):
+            if tuple(tensor.shape) != expected or tensor.ndim != 1:
+                raise CheckpointError(f"{path}: tensor {key!r} has shape {tuple(tensor.shape)}, expected {expected}")
+            if not torch.isfinite(tensor).all():
+                index = int(torch.nonzero(~torch.isfinite(tensor))[0, 0])
+                raise CheckpointError(f"{path}: tensor {key!r}[{index}] is {tensor[index].item()}, expected finite")
+        try:
+            std_floor = float(metadata["std_floor"])
+        except (KeyError, ValueError) as exc:
+            raise CheckpointError(f"{path}: metadata 'std_floor' missing or not a number") from exc
+        if not (math.isfinite(std_floor) and std_floor > 0):
+            raise CheckpointError(f"{path}: metadata 'std_floor' is {std_floor}, expected > 0")
+        if (raw_std < 0).any():
+            index = int(torch.nonzero(raw_std < 0)[0, 0])
+            raise CheckpointError(f"{path}: tensor 'raw_std'[{index}] is negative")
+        if not torch.allclose(std, raw_std.clamp_min(std_floor)):
+            raise CheckpointError(f"{path}: tensor 'std' is not raw_std floored at {std_floor:g} (file edited?)")
+        count = metadata.get("count")
+        return cls(
+            mean.to(torch.float64).numpy(),
+            raw_std.to(torch.float64).numpy(),
+            std_floor=std_floor,
+            count=int(count) if count is not None and count.isdigit() else None,
+        )

@@ -1,0 +1,334 @@
+"""The contract every conditioning modality implements: :class:`ModalitySpec`.
+
+A plugin registers one :class:`ModalitySpec` instance per modality through the
+``omg_register_modalities`` hook. The trainer, the pipeline and the CLI see
+modalities only through this class, so it is the complete list of what a
+modality has to provide:
+
+* what it is: :attr:`~ModalitySpec.name`, :attr:`~ModalitySpec.interface`
+  (``"context"`` tokens or ``"frame"``-aligned modulation) and a typed pydantic
+  config (:attr:`~ModalitySpec.config_class`, a :class:`ModalityConfig`);
+* how raw input becomes a batched :class:`~omg_core.model.conditioning.Condition`
+  (:meth:`~ModalitySpec.preprocess`, :meth:`~ModalitySpec.collate`) and what an
+  absent modality feeds (:meth:`~ModalitySpec.null_condition`);
+* which trainable modules turn a Condition into what the backbone consumes
+  (:meth:`~ModalitySpec.build_encoder`, :meth:`~ModalitySpec.build_adapter`,
+  combined by :class:`ModalityModule`).
+
+``omg_core.testing.check_modality`` runs the whole contract against a spec.
+"""
+
+from __future__ import annotations
+
+import keyword
+import math
+import re
+import typing
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from torch import nn
+
+from omg_core.errors import OMGError, PluginError
+from omg_core.model.conditioning import Condition, ContextTokens, FrameModulation
+
+__all__ = [
+    "INTERFACES",
+    "RESERVED_MODALITY_NAMES",
+    "ConditionError",
+    "Interface",
+    "ModalityConfig",
+    "ModalityModule",
+    "ModalitySpec",
+    "validate_modality_name",
+    "validate_modality_spec",
+]
+
+Interface = Literal["context", "frame"]
+INTERFACES: tuple[str, ...] = typing.get_args(Interface)
+
+# "history" names the core's own history tokens (always kept by guidance), so no modality may take it.
+RESERVED_MODALITY_NAMES: frozenset[str] = frozenset({"history"})
+
+_NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]*")
+_MAX_NAME_LENGTH = 64
+
+
+class ConditionError(OMGError, ValueError):
+    """A modality's raw input or Condition has the wrong shape, dtype or batch layout."""
+
+
+class ModalityConfig(BaseModel):
+    """Base of every modality's typed config (one pydantic model per modality).
+
+    A subclass narrows ``kind`` to ``Literal["<modality name>"]`` with that name
+    as its default, and adds the modality's own dims and options. Configs are
+    stored in checkpoints with ``model_dump_json()`` and read back through the
+    plugin registry by their ``kind`` (``omg_core.plugins.parse_modality_config``),
+    never by evaluating code.
+    """
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    kind: str = Field(description="The modality name; subclasses narrow it to Literal['<name>'].")
+    dropout: float = Field(
+        0.1,
+        ge=0.0,
+        le=1.0,
+        description="Training-time probability of dropping this modality per sample (CFG null branch).",
+    )
+    guidance_scale: float = Field(
+        1.0,
+        ge=0.0,
+        description="Default classifier-free guidance scale of this modality's branch at inference.",
+    )
+
+    # Field validators are inherited by name, so the ranges hold even when a subclass redefines
+    # the field with only a new default (``dropout: float = 0.3``), which drops Field(ge=, le=).
+    @field_validator("dropout")
+    @classmethod
+    def _dropout_is_probability(cls, value: float) -> float:
+        if not (0.0 <= value <= 1.0):
+            raise ValueError(f"dropout must be a probability in [0, 1], got {value}")
+        return value
+
+    @field_validator("guidance_scale")
+    @classmethod
+    def _guidance_scale_is_non_negative(cls, value: float) -> float:
+        if not (math.isfinite(value) and value >= 0.0):
+            raise ValueError(f"guidance_scale must be finite and >= 0, got {value}")
+        return value
+
+
+class ModalitySpec(ABC):
+    """What a conditioning modality provides to the core.
+
+    Subclasses set the three class attributes and implement the abstract
+    methods; one instance is registered per modality. Methods receive the
+    modality's config explicitly, so a spec holds no per-run state.
+
+    Attributes:
+        name: the modality name: a lowercase identifier (``[a-z][a-z0-9_]*``),
+            unique across installed plugins, used on the CLI (``--modalities``,
+            ``--guidance name=3``) and as the key of its Condition everywhere.
+        interface: ``"frame"``: per-frame features aligned with the H future
+            frames, turned by the adapter into per-layer FiLM / AdaLN
+            modulation; ``"context"``: tokens appended to the cross-attention
+            context.
+        config_class: the :class:`ModalityConfig` subclass for this modality;
+            its ``kind`` field is ``Literal[name]`` with default ``name`` and
+            every field has a default.
+    """
+
+    name: str
+    interface: Interface
+    config_class: type[ModalityConfig]
+
+    def default_config(self) -> ModalityConfig:
+        """The config used when the user gives none (the paper's settings for built-ins)."""
+        return self.config_class()
+
+    @abstractmethod
+    def input_dim(self, config: ModalityConfig) -> int:
+        """Raw per-frame (frame) or per-token (context) feature size, e.g. 35 for audio, 18 for Pico keypoints."""
+
+    @abstractmethod
+    def preprocess(self, raw: Any, config: ModalityConfig, *, horizon: int, fps: float) -> Condition:
+        """Turn one unbatched raw input into a batch-of-1 Condition.
+
+        ``raw`` is whatever the modality accepts from users (a WAV path, a
+        string, an array). ``horizon`` is the number of future frames H and
+        ``fps`` the motion frame rate. Frame modalities return ``value``
+        ``[1,H,input_dim]`` and a bool ``mask`` ``[1,H]`` (False for frames the
+        input does not cover); context modalities return ``value`` with batch
+        first and a bool ``mask`` ``[1]`` or ``[1,N]``. Malformed input raises
+        :class:`ConditionError` (or another ``OMGError``) naming the input.
+        """
+
+    def collate(self, conditions: Sequence[Condition]) -> Condition:
+        """Batch Conditions (each batch-first) into one; the default concatenates along the batch dimension.
+
+        Override it when inputs of one batch differ in size (e.g. pad variable
+        token counts and extend the mask).
+        """
+        if len(conditions) == 0:
+            raise ConditionError(f"modality {self.name!r}: collate() needs at least one Condition")
+        first = conditions[0]
+        for index, condition in enumerate(conditions[1:], start=1):
+            if condition.value.shape[1:] != first.value.shape[1:] or condition.mask.shape[1:] != first.mask.shape[1:]:
+                raise ConditionError(
+                    f"modality {self.name!r}: cannot collate condition {index} with condition 0: "
+                    f"value {list(condition.value.shape)} vs {list(first.value.shape)}, "
+                    f"mask {list(condition.mask.shape)} vs {list(first.mask.shape)} must agree beyond the batch "
+                    "dimension (override collate() to pad)"
+                )
+            extra_keys = set(condition.extra or {})
+            if extra_keys != set(first.extra or {}):
+                raise ConditionError(
+                    f"modality {self.name!r}: cannot collate condition {index} with condition 0: "
+                    f"extra keys {sorted(extra_keys)} vs {sorted(first.extra or {})}"
+                )
+        value = torch.cat([condition.value for condition in conditions], dim=0)
+        mask = torch.cat([condition.mask for condition in conditions], dim=0)
+        extra = None
+        if first.extra is not None:
+            extra = {key: torch.cat([condition.extra[key] for condition in conditions], dim=0) for key in first.extra}  # type: ignore[index]
+        return Condition(value=value, mask=mask, extra=extra)
+
+    @abstractmethod
+    def build_encoder(self, config: ModalityConfig, hidden_dim: int) -> nn.Module:
+        """The module that encodes a batched Condition.
+
+        Frame modalities: ``encoder(condition) -> Tensor [B,H,Dm]`` (the mask
+        passes through unchanged to the adapter). Context modalities:
+        ``encoder(condition) -> ContextTokens`` with tokens ``[B,N,De]`` and a
+        bool mask ``[B,N]``. ``hidden_dim`` is the backbone width D, which the
+        encoder may use as its output size. A frozen pretrained encoder (e.g.
+        T5) sets ``requires_grad_(False)`` on its own parameters.
+        """
+
+    @abstractmethod
+    def build_adapter(self, config: ModalityConfig, hidden_dim: int, num_layers: int) -> nn.Module:
+        """The module between the encoder and the backbone, called as ``adapter(features, mask)``.
+
+        Frame modalities: a zero-initialized FiLM or AdaLN adapter (e.g.
+        ``omg_core.model.adapters.FiLMAdapter``) mapping features ``[B,H,Dm]``
+        and mask ``[B,H]`` to a :class:`FrameModulation` with params
+        ``[B,num_layers,H,k*hidden_dim]`` that are exactly zero when freshly
+        built, so a new modality leaves the backbone's output unchanged.
+        Context modalities: a projector (e.g. ``ContextProjector``) mapping
+        tokens ``[B,N,De]`` and mask ``[B,N]`` to :class:`ContextTokens` of
+        width ``hidden_dim``, with an optional gate >= 0.
+        """
+
+    @abstractmethod
+    def null_condition(self, config: ModalityConfig, batch_size: int, horizon: int) -> Condition:
+        """What an absent modality feeds: a Condition of ``batch_size`` whose mask is all False.
+
+        Its tensors must collate with real Conditions of the same horizon, so
+        that conditioned and null samples can share one batched forward.
+        """
+
+    @abstractmethod
+    def example_input(self, config: ModalityConfig, horizon: int, fps: float) -> Any:
+        """A small raw input in the real user-facing format, accepted by :meth:`preprocess`.
+
+        Used by the contract tests (``omg_core.testing.check_modality``); it
+        may create a file (e.g. a short WAV) in a temporary directory.
+        """
+
+    def build_module(self, config: ModalityConfig, hidden_dim: int, num_layers: int) -> ModalityModule:
+        """Encoder and adapter in one module, applied the way the backbone expects (see :class:`ModalityModule`)."""
+        return ModalityModule(
+            self.interface,
+            self.build_encoder(config, hidden_dim),
+            self.build_adapter(config, hidden_dim, num_layers),
+        )
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={getattr(self, 'name', None)!r}, interface={getattr(self, 'interface', None)!r})"
+
+
+class ModalityModule(nn.Module):
+    """A modality's trainable part: ``encoder`` then ``adapter``, with the one calling convention.
+
+    ``forward(condition)`` returns a :class:`FrameModulation` for frame
+    modalities and :class:`ContextTokens` (hidden width) for context ones. Its
+    ``state_dict`` (keys ``encoder.*`` and ``adapter.*``) is what a checkpoint
+    stores per plugin.
+    """
+
+    def __init__(self, interface: Interface, encoder: nn.Module, adapter: nn.Module) -> None:
+        super().__init__()
+        if interface not in INTERFACES:
+            raise PluginError(f"interface must be one of {list(INTERFACES)}, got {interface!r}")
+        self.interface = interface
+        self.encoder = encoder
+        self.adapter = adapter
+
+    def forward(self, condition: Condition) -> FrameModulation | ContextTokens:
+        if self.interface == "frame":
+            features = self.encoder(condition)  # [B,H,Dm]
+            return self.adapter(features, condition.mask)
+        encoded: ContextTokens = self.encoder(condition)  # tokens [B,N,De], mask [B,N]
+        return self.adapter(encoded.tokens, encoded.mask)
+
+
+def validate_modality_name(name: object) -> str:
+    """Return ``name`` if it is a valid modality name, else raise PluginError saying why."""
+    if not isinstance(name, str):
+        raise PluginError(f"modality name must be a str, got {type(name).__name__} {name!r}")
+    if not _NAME_PATTERN.fullmatch(name) or keyword.iskeyword(name) or len(name) > _MAX_NAME_LENGTH:
+        raise PluginError(
+            f"invalid modality name {name!r}: expected a lowercase identifier matching [a-z][a-z0-9_]* "
+            f"of at most {_MAX_NAME_LENGTH} characters and not a Python keyword"
+        )
+    if name in RESERVED_MODALITY_NAMES:
+        raise PluginError(
+            f"modality name {name!r} is reserved by the core (reserved: {sorted(RESERVED_MODALITY_NAMES)})"
+        )
+    return name
+
+
+def validate_modality_spec(spec: object) -> ModalitySpec:
+    """Check the static part of the contract (cheap; run for every registered spec).
+
+    Raises PluginError naming the spec and the offending member. The runtime
+    part (preprocess, modules, shapes, zero-init) is checked by
+    ``omg_core.testing.check_modality``.
+    """
+    if isinstance(spec, type) and issubclass(spec, ModalitySpec):
+        raise PluginError(
+            f"register() got the class {spec.__name__}; register an instance: register({spec.__name__}())"
+        )
+    if not isinstance(spec, ModalitySpec):
+        raise PluginError(f"register() expects a ModalitySpec instance, got {type(spec).__name__} {spec!r}")
+    label = type(spec).__name__
+    for attribute in ("name", "interface", "config_class"):
+        if not hasattr(spec, attribute):
+            raise PluginError(f"{label}: missing required attribute {attribute!r}")
+    name = spec.name
+    try:
+        validate_modality_name(name)
+    except PluginError as exc:
+        raise PluginError(f"{label}.name: {exc}") from None
+    label = f"modality {name!r} ({type(spec).__name__})"
+    if spec.interface not in INTERFACES:
+        raise PluginError(f"{label}: interface must be one of {list(INTERFACES)}, got {spec.interface!r}")
+
+    config_class = spec.config_class
+    if not (isinstance(config_class, type) and issubclass(config_class, ModalityConfig)):
+        raise PluginError(f"{label}: config_class must be a ModalityConfig subclass, got {config_class!r}")
+    if config_class is ModalityConfig:
+        raise PluginError(f"{label}: config_class must be a subclass of ModalityConfig with kind: Literal[{name!r}]")
+    if config_class.model_config.get("extra") != "forbid":
+        raise PluginError(f"{label}: {config_class.__name__}.model_config must keep extra='forbid'")
+    kind_field = config_class.model_fields.get("kind")
+    kind_annotation = None if kind_field is None else kind_field.annotation
+    if typing.get_origin(kind_annotation) is not Literal or typing.get_args(kind_annotation) != (name,):
+        raise PluginError(
+            f"{label}: {config_class.__name__}.kind must be declared as kind: Literal[{name!r}] = {name!r}, "
+            f"got {kind_annotation!r}"
+        )
+
+    try:
+        config = spec.default_config()
+    except Exception as exc:
+        raise PluginError(f"{label}: default_config() raised {type(exc).__name__}: {exc}") from exc
+    if not isinstance(config, config_class):
+        raise PluginError(
+            f"{label}: default_config() must return a {config_class.__name__}, got {type(config).__name__}"
+        )
+    if config.kind != name:
+        raise PluginError(f"{label}: default_config().kind is {config.kind!r}, expected {name!r}")
+
+    try:
+        dim = spec.input_dim(config)
+    except Exception as exc:
+        raise PluginError(f"{label}: input_dim(default_config()) raised {type(exc).__name__}: {exc}") from exc
+    if isinstance(dim, bool) or not isinstance(dim, int) or dim <= 0:
+        raise PluginError(f"{label}: input_dim() must return a positive int, got {dim!r}")
+    return spec
