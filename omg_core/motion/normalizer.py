@@ -188,9 +188,7 @@ class Normalizer(nn.Module):
     # ----------------------------------------------------------------- construction
 
     @classmethod
-    def from_data(
-        cls, data: ArrayLike | Iterable[ArrayLike], *, std_floor: float = DEFAULT_STD_FLOOR
-    ) -> Normalizer:
+    def from_data(cls, data: ArrayLike | Iterable[ArrayLike], *, std_floor: float = DEFAULT_STD_FLOOR) -> Normalizer:
         """Statistics of one (..., C) array/tensor, or of an iterable of them (streamed)."""
         accumulator = FeatureStatsAccumulator()
         if isinstance(data, (Tensor, np.ndarray)):

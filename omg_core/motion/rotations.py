@@ -73,8 +73,11 @@ def quat_rotate(q: Tensor, v: Tensor) -> Tensor:
     """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4)."""
     w = q[..., :1]
     u = q[..., 1:]
+    # linalg.cross only broadcasts inputs of equal rank: expand both to the common batch shape (views).
+    batch = torch.broadcast_shapes(u.shape[:-1], v.shape[:-1])
+    u = u.expand(batch + (3,))
     # v' = v + 2w (u x v) + 2 u x (u x v): cheaper than two Hamilton products.
-    uv = torch.linalg.cross(u, v)  # broadcasts over batch dims
+    uv = torch.linalg.cross(u, v.expand(batch + (3,)))
     uuv = torch.linalg.cross(u, uv)
     return v + 2.0 * (w * uv + uuv)
 
@@ -156,19 +159,22 @@ def quat_to_axis_angle(q: Tensor) -> Tensor:
 
 
 def quat_slerp(q0: Tensor, q1: Tensor, t: Tensor | float) -> Tensor:
-    """Spherical linear interpolation along the shorter arc; ``t`` broadcasts (...)."""
-    t = torch.as_tensor(t, dtype=q0.dtype, device=q0.device)
-    if t.dim() < q0.dim():
-        t = t[..., None]
+    """Spherical linear interpolation along the shorter arc.
+
+    ``q0``, ``q1``: (..., 4); ``t``: a float or a tensor of the batch shape (...)
+    (it broadcasts against the quaternions' batch shape).
+    """
+    t = torch.as_tensor(t, dtype=q0.dtype, device=q0.device)[..., None]  # (...) -> (..., 1)
     dot = (q0 * q1).sum(dim=-1, keepdim=True)
     q1 = torch.where(dot < 0, -q1, q1)
     dot = dot.abs().clamp(max=1.0)
-    theta = torch.acos(dot)
+    with torch.no_grad():
+        near = torch.sin(torch.acos(dot)) < 1e-6  # nearly identical: linear interpolation is exact enough
+    # acos has an infinite slope at 1; feed the unused branch a harmless value so gradients stay finite.
+    theta = torch.acos(torch.where(near, torch.zeros_like(dot), dot))
     sin_theta = torch.sin(theta)
-    near = sin_theta < 1e-6  # nearly identical: linear interpolation is exact enough
-    safe_sin = torch.where(near, torch.ones_like(sin_theta), sin_theta)
-    w0 = torch.where(near, 1.0 - t, torch.sin((1.0 - t) * theta) / safe_sin)
-    w1 = torch.where(near, t, torch.sin(t * theta) / safe_sin)
+    w0 = torch.where(near, 1.0 - t, torch.sin((1.0 - t) * theta) / sin_theta)
+    w1 = torch.where(near, t, torch.sin(t * theta) / sin_theta)
     return quat_normalize(w0 * q0 + w1 * q1)
 
 

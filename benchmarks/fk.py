@@ -1,0 +1,182 @@
+"""Batched torch FK vs a per-frame MuJoCo loop on real G1 motion.
+
+Concatenates g1-moves clips (30 FPS) to ``--frames`` frames, computes the 30
+body positions with ``mujoco.mj_kinematics`` frame by frame and with
+``G1.fk`` in one batched call, checks that both agree, and reports timings
+(median over ``--repeats`` interleaved runs; shared machines are noisy).
+
+    python benchmarks/fk.py                  # table
+    python benchmarks/fk.py --json           # machine-readable
+    python benchmarks/fk.py --threads 1 --frames 20000 --mjcf ../shared/g1/g1_29dof.xml
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import torch
+
+from omg_core.motion import BODY_NAMES, G1
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = Path(os.environ.get("OMG_SHARED", REPO_ROOT.parent / "shared")) / "data" / "g1-moves"
+FLOAT64_TOLERANCE_M = 1e-5
+
+
+def load_motion(data_dir: Path, num_frames: int) -> np.ndarray:
+    """qpos36 (num_frames, 36) at 30 FPS from the g1-moves CSVs (60 FPS, root quaternion xyzw)."""
+    clips = sorted(data_dir.glob("*.csv"))
+    if not clips:
+        raise SystemExit(f"no g1-moves CSVs in {data_dir} (set OMG_SHARED or pass --data)")
+    parts, total = [], 0
+    for path in clips:
+        rows = np.loadtxt(path, delimiter=",", dtype=np.float64)[::2]
+        parts.append(np.concatenate([rows[:, :3], rows[:, [6, 3, 4, 5]], rows[:, 7:]], axis=1))
+        total += rows.shape[0]
+        if total >= num_frames:
+            break
+    motion = np.concatenate(parts)
+    if motion.shape[0] < num_frames:
+        reps = -(-num_frames // motion.shape[0])
+        motion = np.tile(motion, (reps, 1))
+    return np.ascontiguousarray(motion[:num_frames])
+
+
+def mujoco_loop(robot: G1, qpos: np.ndarray) -> Callable[[], np.ndarray]:
+    """The baseline: one mj_kinematics call per frame, positions copied out."""
+    model = robot.mj_model
+    data = mujoco.MjData(model)
+    mj_qpos = robot.qpos_to_mujoco(qpos)
+    body_ids = np.array([model.body(name).id for name in BODY_NAMES])
+    out = np.empty((qpos.shape[0], len(BODY_NAMES), 3))
+
+    def run() -> np.ndarray:
+        for i in range(mj_qpos.shape[0]):
+            data.qpos[:] = mj_qpos[i]
+            mujoco.mj_kinematics(model, data)
+            out[i] = data.xpos[body_ids]
+        return out
+
+    return run
+
+
+def timed(fn: Callable[[], object]) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=10_000, help="frames of real motion (default 10000)")
+    parser.add_argument("--mjcf", type=Path, default=None, help="robot MJCF (default: G1.load()'s choice)")
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="g1-moves folder")
+    parser.add_argument("--repeats", type=int, default=7, help="timed runs per method (default 7)")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--device", default="cpu", help="torch device for the batched FK (default cpu)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+
+    robot = G1.load(args.mjcf)
+    qpos = load_motion(args.data, args.frames)
+    baseline = mujoco_loop(robot, qpos)
+    reference = baseline().copy()
+
+    variants: dict[str, tuple[torch.dtype, Callable[[], torch.Tensor]]] = {}
+    for dtype in (torch.float64, torch.float32):
+        tensor = torch.from_numpy(qpos).to(device=args.device, dtype=dtype)
+
+        def run(tensor: torch.Tensor = tensor) -> torch.Tensor:
+            out = robot.fk(tensor)
+            if out.device.type == "cuda":
+                torch.cuda.synchronize()
+            return out
+
+        variants[f"torch {str(dtype).removeprefix('torch.')}"] = (dtype, run)
+    errors = {}
+    for name, (_, run) in variants.items():
+        errors[name] = float(np.abs(run().double().cpu().numpy() - reference).max())
+        run()  # warm-up
+
+    times: dict[str, list[float]] = {"mujoco loop": []} | {name: [] for name in variants}
+    for _ in range(args.repeats):  # interleaved, so load changes hit every method alike
+        times["mujoco loop"].append(timed(baseline))
+        for name, (_, run) in variants.items():
+            times[name].append(timed(run))
+
+    base_median = statistics.median(times["mujoco loop"])
+    rows = []
+    for name, samples in times.items():
+        median = statistics.median(samples)
+        rows.append(
+            {
+                "method": name,
+                "median_ms": 1e3 * median,
+                "min_ms": 1e3 * min(samples),
+                "us_per_frame": 1e6 * median / args.frames,
+                "speedup": base_median / median,
+                "max_error_m": 0.0 if name == "mujoco loop" else errors[name],
+            }
+        )
+    result = {
+        "benchmark": "fk",
+        "frames": args.frames,
+        "repeats": args.repeats,
+        "mjcf": str(robot.mjcf_path),
+        "device": args.device,
+        "machine": {
+            "cpu": cpu_name(),
+            "cores": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "mujoco": mujoco.__version__,
+            "python": platform.python_version(),
+        },
+        "results": rows,
+    }
+    float64_error = errors["torch float64"]
+    ok = float64_error < FLOAT64_TOLERANCE_M
+    result["agrees_with_mujoco"] = ok
+
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        m = result["machine"]
+        print(f"FK of {args.frames} real frames, {robot.mjcf_path.name}, {args.repeats} runs (median)")
+        print(f"{m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads), ", end="")
+        print(f"mujoco {m['mujoco']}")
+        print(f"{'method':<15}{'median ms':>11}{'min ms':>9}{'us/frame':>10}{'speedup':>9}{'max |dpos| m':>14}")
+        for row in rows:
+            print(
+                f"{row['method']:<15}{row['median_ms']:>11.2f}{row['min_ms']:>9.2f}{row['us_per_frame']:>10.3f}"
+                f"{row['speedup']:>8.1f}x{row['max_error_m']:>14.2e}"
+            )
+        if not ok:
+            print(f"MISMATCH: float64 FK differs from MuJoCo by {float64_error:.3e} m", file=sys.stderr)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
