@@ -24,6 +24,7 @@ from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import load_pretrained, save_pretrained
 from omg_core.plugins import ConditionError, get_modality, plugin_report
 from omg_core.testing import check_modality
+from text_fixtures import EOS_ID, TINY_WIDTH, build_tiny_t5, g1_moves_captions
 from omg_modalities.text import (
     ATTENTION_MASK_KEY,
     TextConfig,
@@ -36,8 +37,6 @@ from omg_modalities.text import (
 )
 
 H, L, F = 60, 10, 125
-TINY_WIDTH = 32
-EOS_ID = 1
 
 
 @pytest.fixture(autouse=True)
@@ -51,8 +50,7 @@ def _offline_and_fresh_cache(monkeypatch):
 
 @pytest.fixture(scope="module")
 def captions(g1_moves_dir: Path) -> list[str]:
-    clips = json.loads((g1_moves_dir / "captions.json").read_text())
-    texts = [caption for clip in clips.values() for caption in clip["captions"]]
+    texts = g1_moves_captions(g1_moves_dir)
     assert len(texts) == 104
     return texts
 
@@ -60,32 +58,7 @@ def captions(g1_moves_dir: Path) -> list[str]:
 @pytest.fixture(scope="module")
 def tiny_t5_dir(tmp_path_factory, captions) -> Path:
     """A tiny T5 encoder and a T5-style Unigram tokenizer (trained on the captions), saved like a hub snapshot."""
-    from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
-    from transformers import PreTrainedTokenizerFast, T5Config, T5EncoderModel
-
-    unigram = Tokenizer(models.Unigram())
-    unigram.normalizer = normalizers.Sequence([normalizers.NFKC(), normalizers.Lowercase()])
-    unigram.pre_tokenizer = pre_tokenizers.Metaspace()
-    unigram.decoder = decoders.Metaspace()
-    trainer = trainers.UnigramTrainer(vocab_size=200, special_tokens=["<pad>", "</s>", "<unk>"], unk_token="<unk>")
-    unigram.train_from_iterator(captions, trainer=trainer)
-    # Like T5: every sequence ends with </s>.
-    unigram.post_processor = processors.TemplateProcessing(single="$A </s>", special_tokens=[("</s>", EOS_ID)])
-    tokenizer = PreTrainedTokenizerFast(
-        tokenizer_object=unigram, pad_token="<pad>", eos_token="</s>", unk_token="<unk>"
-    )
-    assert tokenizer.pad_token_id == 0 and tokenizer.eos_token_id == EOS_ID
-
-    directory = tmp_path_factory.mktemp("tiny-t5")
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        config = T5Config(
-            vocab_size=len(tokenizer), d_model=TINY_WIDTH, d_kv=8, d_ff=64, num_layers=2, num_heads=4,
-            pad_token_id=0, eos_token_id=EOS_ID, decoder_start_token_id=0,
-        )
-        T5EncoderModel(config).save_pretrained(directory)
-    tokenizer.save_pretrained(directory)
-    return directory
+    return build_tiny_t5(tmp_path_factory.mktemp("tiny-t5"), captions)
 
 
 @pytest.fixture()

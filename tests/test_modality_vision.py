@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -328,15 +330,26 @@ def test_camera_rides_on_the_torso_and_poses_map_like_g1_fk(g1_moves_dir):
     assert math.degrees(math.atan2(-local[2], local[0])) == pytest.approx(scene.config.camera_pitch_deg)
 
 
-def test_no_opengl_backend_is_a_clear_error(monkeypatch):
-    import ctypes.util
-
-    monkeypatch.delenv("MUJOCO_GL", raising=False)
-    monkeypatch.setattr(ctypes.util, "find_library", lambda name: None)
-    with pytest.raises(VisionRenderError, match="no headless OpenGL backend.*libEGL not found.*libOSMesa not found"):
-        available_backend()
-    with pytest.raises(VisionRenderError, match="unknown OpenGL backend 'glfw'"):
-        available_backend("glfw")
+def test_no_opengl_backend_is_a_clear_error():
+    # A fresh interpreter: once a process has picked a PyOpenGL platform it cannot switch, so an
+    # earlier rendering test in the same worker would change the message for OSMesa.
+    code = """
+import ctypes.util, os
+os.environ.pop("MUJOCO_GL", None); os.environ.pop("PYOPENGL_PLATFORM", None)
+ctypes.util.find_library = lambda name: None
+from omg_modalities.vision.camera import VisionRenderError, available_backend
+for backend in (None, "glfw"):
+    try:
+        available_backend() if backend is None else available_backend(backend)
+    except VisionRenderError as exc:
+        print(exc)
+"""
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert result.returncode == 0, result.stderr
+    first, second = result.stdout.strip().splitlines()
+    assert re.search("no headless OpenGL backend.*libEGL not found.*libOSMesa not found", first), first
+    assert "unknown OpenGL backend 'glfw'" in second
 
 
 # --------------------------------------------------------------------------- rendering (needs EGL / OSMesa)

@@ -172,13 +172,18 @@ def test_hookspecs_and_markers():
 # ---------------------------------------------------------------- in-process registration
 
 
+def _active_report():
+    """The plugin report without the installed plugins that OMG_PLUGINS="" disabled (the built-ins)."""
+    return [info for info in plugin_report() if info.status != "disabled"]
+
+
 def test_registered_modality_context_manager(constant_plugin):
     spec = constant_plugin.ConstantSpec()
     with registered_modality(spec) as yielded:
         assert yielded is spec and get_modality("constant") is spec
-        assert [info.name for info in plugin_report()] == ["in-process-constant"]
+        assert [info.name for info in _active_report()] == ["in-process-constant"]
     assert "constant" not in list_modalities()
-    assert plugin_report() == []
+    assert _active_report() == []
 
 
 def test_unregister_plugin_removes_everything(constant_plugin):
@@ -210,7 +215,7 @@ def test_in_process_duplicate_is_rejected_and_names_both(constant_plugin):
             match='duplicate modality "constant": in-process plugin "second" registers it, but in-process plugin "first"',
         ):
             register_plugin(_plugin_registering(constant_plugin.ConstantSpec()), name="second")
-        assert [info.name for info in plugin_report()] == ["first"]
+        assert [info.name for info in _active_report()] == ["first"]
 
 
 def test_plugin_registering_twice_in_one_hook(constant_plugin):
@@ -231,7 +236,7 @@ def test_broken_in_process_plugin_registers_nothing(constant_plugin):
         match='Error loading plugin "half": hook omg_register_modalities raised RuntimeError: second spec failed',
     ):
         register_plugin(HalfBroken(), name="half")
-    assert list_modalities() == {} and not pm.has_plugin("half") and plugin_report() == []
+    assert list_modalities() == {} and not pm.has_plugin("half") and _active_report() == []
 
 
 def test_plugin_calling_sys_exit_is_contained():
@@ -838,7 +843,18 @@ def test_testing_module_imports_without_torch():
 # ---------------------------------------------------------------- meta-tests (datasette style)
 
 
-def test_every_installed_modality_passes_the_contract(monkeypatch):
+def _offline_contract_configs(tmp_path_factory) -> dict:
+    """Configs for built-ins whose default config names hub weights this offline machine does not have."""
+    from text_fixtures import TINY_WIDTH, build_tiny_t5, g1_moves_captions
+
+    from conftest import G1_MOVES
+    from omg_modalities.text import TextConfig
+
+    tiny_t5 = build_tiny_t5(tmp_path_factory.mktemp("contract-t5"), g1_moves_captions(G1_MOVES))
+    return {"text": TextConfig(encoder=str(tiny_t5), embed_dim=TINY_WIDTH)}
+
+
+def test_every_installed_modality_passes_the_contract(monkeypatch, tmp_path_factory):
     """Whatever the omg entry-point group provides (the built-ins first of all) loads cleanly and passes check_modality."""
     monkeypatch.delenv(ALLOW_ENV)
     reset_plugins()
@@ -849,10 +865,11 @@ def test_every_installed_modality_passes_the_contract(monkeypatch):
     specs = list_modalities()
     if not specs:
         pytest.skip('no modality plugins installed (the "omg" entry-point group is empty)')
+    offline = _offline_contract_configs(tmp_path_factory)
     failures = []
     for spec in specs.values():
         try:
-            check_modality(spec)
+            check_modality(spec, config=offline.get(spec.name))
         except AssertionError as exc:
             failures.append(str(exc))
     assert not failures, "\n".join(failures)
