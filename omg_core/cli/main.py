@@ -29,6 +29,12 @@ COMMAND_MODULES: list[str] = [
     "omg_core.cli.plugins",
     "omg_core.cli.track",
     "omg_core.cli.render",
+    "omg_core.cli.data",
+    "omg_core.cli.train",
+    "omg_core.cli.generate",
+    "omg_core.cli.bench",
+    "omg_core.cli.export",
+    "omg_core.cli.eval",
 ]
 
 

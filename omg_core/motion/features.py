@@ -32,6 +32,7 @@ from omg_core.motion.rotations import (
     quat_normalize,
     quat_rotate,
     quat_standardize,
+    quat_to_matrix,
     quat_to_rot6d,
     rot6d_to_quat,
 )
@@ -100,6 +101,14 @@ def anchor_frame(anchor_qpos: Tensor) -> tuple[Tensor, Tensor]:
     return anchor_qpos[..., :3], quat_heading(quat_normalize(anchor_qpos[..., 3:7]))
 
 
+def _rotate_points(rotation: Tensor, points: Tensor) -> Tensor:
+    """Rotate points ``(..., T, K, 3)`` by one matrix ``(..., 3, 3)`` per batch element.
+
+    Row vectors times Rᵀ: one small matmul, much cheaper than a quaternion rotation per point.
+    """
+    return points @ rotation.transpose(-1, -2)[..., None, :, :]  # (..., T, K, 3) @ (..., 1, 3, 3)
+
+
 def canonicalize_points(points: Tensor, anchor_qpos: Tensor) -> Tensor:
     """World points ``(..., T, K, 3)`` -> the anchor's canonical frame: ``h_a⁻¹ ⊗ (x − p_a)``.
 
@@ -108,7 +117,7 @@ def canonicalize_points(points: Tensor, anchor_qpos: Tensor) -> Tensor:
     p_a, h_a = anchor_frame(anchor_qpos)
     _check_points(points)
     points = points.to(p_a.dtype)
-    return quat_rotate(quat_conjugate(h_a)[..., None, None, :], points - p_a[..., None, None, :])
+    return _rotate_points(quat_to_matrix(quat_conjugate(h_a)), points - p_a[..., None, None, :])
 
 
 def uncanonicalize_points(points: Tensor, anchor_qpos: Tensor) -> Tensor:
@@ -116,7 +125,7 @@ def uncanonicalize_points(points: Tensor, anchor_qpos: Tensor) -> Tensor:
     p_a, h_a = anchor_frame(anchor_qpos)
     _check_points(points)
     points = points.to(p_a.dtype)
-    return quat_rotate(h_a[..., None, None, :], points) + p_a[..., None, None, :]
+    return _rotate_points(quat_to_matrix(h_a), points) + p_a[..., None, None, :]
 
 
 def _check_points(points: Tensor) -> None:
@@ -153,7 +162,7 @@ def encode(qpos: Tensor, anchor: int | Tensor, g1: G1 | None = None) -> Tensor:
     root_pos = quat_rotate(h_inv, qpos[..., :3] - p_a[..., None, :])  # (..., T, 3)
     root_rot = quat_to_rot6d(quat_mul(h_inv, quat_normalize(qpos[..., 3:7])))  # (..., T, 6)
     links = g1.fk(qpos)[..., 1:, :]  # (..., T, 29, 3): non-root bodies
-    links = quat_rotate(h_inv[..., None, :], links - p_a[..., None, None, :])
+    links = _rotate_points(quat_to_matrix(quat_conjugate(h_a)), links - p_a[..., None, None, :])
     links = links.reshape(links.shape[:-2] + (3 * NUM_LINKS,))  # (..., T, 29, 3) -> (..., T, 87)
     return torch.cat([root_pos, root_rot, qpos[..., 7:], links], dim=-1)
 

@@ -196,8 +196,8 @@ class G1:
         jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name) for name in JOINT_NAMES]
         dofs = np.array([model.jnt_dofadr[j] for j in jids])
         # OMG qpos36 -> this model's qpos: free joint first, then each named hinge's address.
-        free = int(model.body_jntadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, BODY_NAMES[0])])
-        free_adr = int(model.jnt_qposadr[free])
+        free_joint = int(model.body_jntadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, BODY_NAMES[0])])
+        free_adr = int(model.jnt_qposadr[free_joint])
         self._mj_qpos_index = np.concatenate(
             [np.arange(free_adr, free_adr + 7), [model.jnt_qposadr[j] for j in jids]]
         ).astype(np.int64)
@@ -208,16 +208,17 @@ class G1:
         sources["joint_limits"] = f"{where}: joint range"
         self.armature = _readonly(model.dof_armature[dofs])
         sources["armature"] = f"{where}: joint armature"
-        self.total_mass = float(model.body_subtreemass[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "pelvis")])
+        root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, BODY_NAMES[0])
+        self.total_mass = float(model.body_subtreemass[root])
         sources["total_mass"] = f"{where}: body masses"
 
-        effort, effort_source = self._effort_limits_from_model(model, jids)
-        effort_source = f"{where}: {effort_source}"
+        effort, stated_by = self._effort_limits_from_model(model, jids)
         if effort is None:
             effort = np.array([sidecar["joints"][n]["effort_limit"] for n in JOINT_NAMES], dtype=np.float64)
-            effort_source = f"{_SIDECAR.name}: effort_limit"
+            sources["effort_limits"] = f"{_SIDECAR.name}: effort_limit"
+        else:
+            sources["effort_limits"] = f"{where}: {stated_by}"
         self.effort_limits = _readonly(effort)
-        sources["effort_limits"] = effort_source
 
         self.velocity_limits = _readonly([sidecar["joints"][n]["velocity_limit"] for n in JOINT_NAMES])
         sources["velocity_limits"] = f"{_SIDECAR.name}: velocity_limit"

@@ -1,0 +1,406 @@
+"""Simulation benchmarks: execution speed, and how many real clips the PD tracker keeps.
+
+    python benchmarks/sim.py speed [--workers 2] [--clips 6] [--seconds 8] [--json]
+    python benchmarks/sim.py keep-rate [--caps 0,0.05,0.1,0.2,0.3,0.5] [--workers 2] [--json]
+    python benchmarks/sim.py feasibility [--seconds 20] [--json]
+
+``speed`` reports seconds of motion executed per wall-clock second (the
+real-time factor) and per CPU second (the speed of one core, unaffected by
+other load on a shared host) for one process, a thread pool, a process pool,
+and, as an upper bound for the physics alone, ``mujoco.rollout`` driving the
+same PD targets open loop. ``keep-rate`` executes every g1-moves clip with the
+plain PD tracker and with the root assist at several caps and reports how
+many pass the paper's fall rule (and the assist actually used).
+``feasibility`` scores every real clip and two impossible edits of it
+(floated 15 cm, leaned 25°; see ``omg_core.sim.perturb``) with the
+tracker-free feasibility score and reports how well the score separates them.
+
+Numbers are printed, not asserted: shared machines are noisy, so each speed
+mode reports the median and the best of ``--repeats`` runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import multiprocessing
+import os
+import platform
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("OMG_SHARED", REPO.parent / "shared"))
+G1_MOVES = SHARED / "data" / "g1-moves"
+
+
+def _clips(count: int | None, seconds: float | None) -> list[tuple[str, np.ndarray, float]]:
+    from omg_core.motion.io import load_motion
+
+    paths = sorted(G1_MOVES.glob("*.csv"))
+    if not paths:
+        sys.exit(f"error: no g1-moves clips in {G1_MOVES} (set OMG_SHARED)")
+    if count is not None:
+        # Spread the selection over the categories (files are sorted by performer/category).
+        paths = [paths[i] for i in np.linspace(0, len(paths) - 1, count).round().astype(int)]
+    out = []
+    for path in paths:
+        motion = load_motion(path)
+        qpos = motion.qpos.astype(np.float64)
+        if seconds is not None:
+            qpos = qpos[: int(seconds * motion.fps) + 1]
+        out.append((path.stem, qpos, motion.fps))
+    return out
+
+
+def _robot(path: str | None):
+    from omg_core.motion.g1 import G1
+
+    return G1.load(path)
+
+
+# --------------------------------------------------------------------------- speed
+
+_thread_state = threading.local()
+# Fresh interpreters: forking after torch has started its thread pool can deadlock the children.
+_SPAWN = multiprocessing.get_context("spawn")
+_process_executor = None
+
+
+def _motion_seconds(clips) -> float:
+    return sum((qpos.shape[0] - 1) / fps for _, qpos, fps in clips)
+
+
+# Each mode returns (wall seconds, CPU seconds spent simulating, seconds of motion simulated).
+# CPU time is what the work cost a core; on a shared host the wall time also holds time others took.
+
+
+def _sequential(clips, robot_path: str | None, workers: int) -> tuple[float, float, float]:
+    from omg_core.sim.executor import Executor
+
+    executor = Executor(_robot(robot_path))
+    start, cpu = time.perf_counter(), time.process_time()
+    for _, qpos, fps in clips:
+        executor.run(qpos, fps)
+    return time.perf_counter() - start, time.process_time() - cpu, _motion_seconds(clips)
+
+
+def _thread_run(robot_path: str | None, qpos: np.ndarray, fps: float) -> None:
+    from omg_core.sim.executor import Executor
+
+    if not hasattr(_thread_state, "executor"):
+        _thread_state.executor = Executor(_robot(robot_path))
+    _thread_state.executor.run(qpos, fps)
+
+
+def _threads(clips, robot_path: str | None, workers: int) -> tuple[float, float, float]:
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        # Warm up: every worker builds its scene before the clock starts.
+        list(pool.map(lambda _: _thread_run(robot_path, clips[0][1][:3], clips[0][2]), range(workers * 2)))
+        start, cpu = time.perf_counter(), time.process_time()
+        list(pool.map(lambda clip: _thread_run(robot_path, clip[1], clip[2]), clips))
+        return time.perf_counter() - start, time.process_time() - cpu, _motion_seconds(clips)
+
+
+def _process_init(robot_path: str | None) -> None:
+    global _process_executor
+    from omg_core.sim.executor import Executor
+
+    _process_executor = Executor(_robot(robot_path))
+
+
+def _process_run(qpos: np.ndarray, fps: float) -> float:
+    """Execute one clip in a worker; returns the CPU seconds it took."""
+    assert _process_executor is not None
+    cpu = time.thread_time()
+    _process_executor.run(qpos, fps)
+    return time.thread_time() - cpu
+
+
+def _processes(clips, robot_path: str | None, workers: int) -> tuple[float, float, float]:
+    with concurrent.futures.ProcessPoolExecutor(
+        workers, mp_context=_SPAWN, initializer=_process_init, initargs=(robot_path,)
+    ) as pool:
+        list(pool.map(_process_run, [clips[0][1][:3]] * workers, [clips[0][2]] * workers))
+        start = time.perf_counter()
+        cpu = sum(pool.map(_process_run, [c[1] for c in clips], [c[2] for c in clips]))
+        return time.perf_counter() - start, cpu, _motion_seconds(clips)
+
+
+def _rollout(clips, robot_path: str | None, workers: int) -> tuple[float, float, float]:
+    """Open-loop PD targets through mujoco.rollout: the physics-only upper bound."""
+    import mujoco
+    from mujoco import rollout
+
+    from omg_core.sim.executor import Executor
+    from omg_core.sim.reference import Reference
+
+    executor = Executor(_robot(robot_path))
+    scene, config = executor.scene, executor.config
+    model = scene.model
+    substeps = config.control_substeps
+    nstep = max(int(np.ceil(((q.shape[0] - 1) / fps) * config.control_hz - 1e-9)) * substeps for _, q, fps in clips)
+    controls = np.zeros((len(clips), nstep, model.nu))
+    states = []
+    data = mujoco.MjData(model)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    for index, (_, qpos, fps) in enumerate(clips):
+        reference = Reference(qpos, fps)
+        times = np.arange(nstep // substeps) / config.control_hz
+        targets = np.stack([reference.qpos_at(t)[7:] for t in times])
+        targets = np.clip(targets, executor.joint_limits[:, 0], executor.joint_limits[:, 1])
+        controls[index] = np.repeat(targets, substeps, axis=0)  # (steps, 29) -> (steps * substeps, 29)
+        mujoco.mj_resetData(model, data)
+        scene.write_state(data, reference.qpos[0], reference.qvel[0])
+        mujoco.mj_forward(model, data)
+        state = np.zeros(mujoco.mj_stateSize(model, spec))
+        mujoco.mj_getState(model, data, state, spec)
+        states.append(state)
+    datas = [mujoco.MjData(model) for _ in range(max(workers, 1))]
+    start, cpu = time.perf_counter(), time.process_time()
+    rollout.rollout(model, datas if workers > 1 else datas[0], np.stack(states), controls)
+    # Every clip is rolled out for the longest clip's steps.
+    return time.perf_counter() - start, time.process_time() - cpu, len(clips) * nstep * model.opt.timestep
+
+
+SPEED_MODES = {"sequential": _sequential, "threads": _threads, "processes": _processes, "rollout": _rollout}
+
+
+def run_speed(args: argparse.Namespace) -> dict[str, Any]:
+    clips = _clips(args.clips, args.seconds)
+    motion_s = _motion_seconds(clips)
+    results: dict[str, Any] = {}
+    for mode, function in SPEED_MODES.items():
+        workers = 1 if mode == "sequential" else args.workers
+        runs = [function(clips, args.robot, workers) for _ in range(args.repeats)]
+        simulated = runs[0][2]
+        wall = statistics.median(run[0] for run in runs)
+        best = min(run[0] for run in runs)
+        cpu = statistics.median(run[1] for run in runs)
+        results[mode] = {
+            "workers": workers,
+            "motion_seconds": simulated,
+            "wall_s": wall,
+            "wall_s_best": best,
+            "cpu_s": cpu,
+            "realtime_factor": simulated / wall,
+            "realtime_factor_per_worker": simulated / wall / workers,
+            # The least-disturbed run: on a shared host, the closest to what the code can do.
+            "realtime_factor_best": simulated / best,
+            # Seconds of motion per CPU second: the speed of one core, whatever else the host runs.
+            "realtime_factor_per_cpu_second": simulated / cpu if cpu > 0 else None,
+        }
+    return {
+        "benchmark": "sim-speed",
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "processor": platform.processor()},
+        "robot": str(_robot(args.robot).mjcf_path),
+        "clips": len(clips),
+        "motion_seconds": motion_s,
+        "control": "50 Hz PD targets, 10 physics substeps of 2 ms",
+        "repeats": args.repeats,
+        "modes": results,
+    }
+
+
+# --------------------------------------------------------------------------- keep rate
+
+_keep_executor = None
+
+
+def _keep_init(robot_path: str | None) -> None:
+    global _keep_executor
+    from omg_core.sim.executor import Executor, ExecutorConfig
+
+    _keep_executor = Executor(_robot(robot_path), ExecutorConfig(stop_on_reject=True))
+
+
+def _keep_run(name: str, qpos: np.ndarray, fps: float, cap: float) -> dict[str, Any]:
+    assert _keep_executor is not None
+    result = _keep_executor.run(qpos, fps, root_assist=cap if cap > 0 else None)
+    return {
+        "clip": name,
+        "cap": cap,
+        "kept": result.kept,
+        "reason": result.screen.reason,
+        "fall_time_s": None if result.fall_frame is None else result.fall_frame / fps,
+        "duration_s": (qpos.shape[0] - 1) / fps,
+        "assist_force_mean_bw": result.summary()["assist_force_mean_bw"],  # over the simulated frames
+        "joint_limit_violated": result.joint_limit_violated,
+    }
+
+
+def run_keep_rate(args: argparse.Namespace) -> dict[str, Any]:
+    clips = _clips(args.clips, args.seconds)
+    caps = [float(c) for c in args.caps.split(",")]
+    jobs = [(name, qpos, fps, cap) for cap in caps for name, qpos, fps in clips]
+    start = time.perf_counter()
+    with concurrent.futures.ProcessPoolExecutor(
+        args.workers, mp_context=_SPAWN, initializer=_keep_init, initargs=(args.robot,)
+    ) as pool:
+        rows = list(pool.map(_keep_run, *zip(*jobs, strict=True)))
+    wall = time.perf_counter() - start
+    per_cap = {}
+    for cap in caps:
+        subset = [row for row in rows if row["cap"] == cap]
+        falls = [row["fall_time_s"] for row in subset if row["fall_time_s"] is not None]
+        per_cap[str(cap)] = {
+            "kept": sum(row["kept"] for row in subset),
+            "clips": len(subset),
+            "fall_time_s_median": statistics.median(falls) if falls else None,
+            "fall_time_s_range": [min(falls), max(falls)] if falls else None,
+            "assist_force_mean_bw": float(np.mean([row["assist_force_mean_bw"] for row in subset])),
+            "joint_limit_violations": sum(row["joint_limit_violated"] for row in subset),
+        }
+    return {
+        "benchmark": "sim-keep-rate",
+        "robot": str(_robot(args.robot).mjcf_path),
+        "rule": "fall if h<0.20 or tilt>85 or (h<0.35 and tilt>60) for >=10 frames at 30 FPS; non-finite rejects",
+        "caps_fraction_of_body_weight": caps,
+        "wall_s": wall,
+        "per_cap": per_cap,
+        "per_clip": rows if args.per_clip else None,
+    }
+
+
+# --------------------------------------------------------------------------- feasibility
+
+
+def _auc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """P(score of an edited clip > score of a real clip), ties counted half."""
+    greater = (positive[:, None] > negative[None, :]).mean()
+    ties = (positive[:, None] == negative[None, :]).mean()
+    return float(greater + 0.5 * ties)
+
+
+def run_feasibility(args: argparse.Namespace) -> dict[str, Any]:
+    from omg_core.sim.feasibility import feasibility
+    from omg_core.sim.perturb import edit_envelope, floated, leaned
+    from omg_core.sim.scene import build_scene
+
+    clips = _clips(args.clips, args.seconds)
+    scene = build_scene(_robot(args.robot), timestep=0.002)
+    edits = {"real": lambda q, fps: q, "floated": floated, "leaned": leaned}
+    scores: dict[str, list[float]] = {name: [] for name in edits}
+    frame_residuals: dict[str, list[np.ndarray]] = {name: [] for name in edits}
+    rows = []
+    start = time.perf_counter()
+    for clip_name, qpos, fps in clips:
+        inside = edit_envelope(len(qpos), fps) > 0.99  # frames where an edit is at full strength
+        row: dict[str, Any] = {"clip": clip_name}
+        for edit_name, edit in edits.items():
+            report = feasibility(edit(qpos, fps), fps, scene=scene)
+            summary = report.summary()
+            scores[edit_name].append(summary["score_pct_bw"])
+            frame_residuals[edit_name].append(100.0 * report.residual_bw[inside])
+            row[edit_name] = summary["score_pct_bw"]
+        rows.append(row)
+    wall = time.perf_counter() - start
+    real = np.asarray(scores["real"])
+    real_frames = np.concatenate(frame_residuals["real"])
+    frame_threshold = float(np.percentile(real_frames, 95))
+    per_edit = {}
+    for name in edits:
+        values = np.asarray(scores[name])
+        frames = np.concatenate(frame_residuals[name])
+        per_edit[name] = {
+            "score_pct_bw_min": float(values.min()),
+            "score_pct_bw_median": float(np.median(values)),
+            "score_pct_bw_max": float(values.max()),
+            "frames_above_real_p95": float((frames > frame_threshold).mean()),
+        }
+        if name != "real":
+            per_edit[name]["clip_auc_vs_real"] = _auc(values, real)
+            per_edit[name]["clips_above_real_max"] = float((values > real.max()).mean())
+    return {
+        "benchmark": "sim-feasibility",
+        "robot": str(scene.robot.mjcf_path),
+        "clips": len(clips),
+        "seconds_per_clip": args.seconds,
+        "frame_threshold_pct_bw": frame_threshold,
+        "wall_s": wall,
+        "per_edit": per_edit,
+        "per_clip": rows if args.per_clip else None,
+    }
+
+
+def _print_feasibility(report: dict[str, Any]) -> None:
+    print(f"{report['clips']} clips, robot {report['robot']} ({report['wall_s']:.0f} s)")
+    print(f"  per-frame threshold = p95 of real frames = {report['frame_threshold_pct_bw']:.1f} % bw")
+    for name, row in report["per_edit"].items():
+        extra = ""
+        if "clip_auc_vs_real" in row:
+            above = 100 * row["clips_above_real_max"]
+            extra = f"  AUC vs real {row['clip_auc_vs_real']:.3f}, above real max {above:.0f} %"
+        print(
+            f"  {name:<8} score min/median/max {row['score_pct_bw_min']:6.1f} / {row['score_pct_bw_median']:6.1f} / "
+            f"{row['score_pct_bw_max']:6.1f} % bw  "
+            f"frames > threshold {100 * row['frames_above_real_p95']:5.1f} %{extra}"
+        )
+
+
+def _print_speed(report: dict[str, Any]) -> None:
+    print(f"{report['clips']} clips, {report['motion_seconds']:.1f} s of motion, robot {report['robot']}")
+    for mode, row in report["modes"].items():
+        print(
+            f"  {mode:<11} workers={row['workers']}  wall {row['wall_s']:6.2f} s  "
+            f"{row['realtime_factor']:6.1f}x real time  ({row['realtime_factor_per_worker']:.1f}x per worker, "
+            f"best run {row['realtime_factor_best']:.1f}x, {row['realtime_factor_per_cpu_second']:.1f}x per CPU second)"
+        )
+
+
+def _print_keep(report: dict[str, Any]) -> None:
+    print(f"robot {report['robot']}  ({report['wall_s']:.0f} s)")
+    for cap, row in report["per_cap"].items():
+        falls = row["fall_time_s_range"]
+        fall_text = (
+            ""
+            if falls is None
+            else f"  falls at {falls[0]:.1f}-{falls[1]:.1f} s (median {row['fall_time_s_median']:.1f})"
+        )
+        print(
+            f"  assist cap {float(cap):4.2f} bw: kept {row['kept']:2d}/{row['clips']}  "
+            f"mean assist {100 * row['assist_force_mean_bw']:5.1f} % bw{fall_text}"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    speed = sub.add_parser("speed", help="seconds of motion executed per wall second")
+    speed.add_argument("--clips", type=int, default=6)
+    speed.add_argument("--seconds", type=float, default=8.0, help="first SECONDS of each clip")
+    speed.add_argument("--repeats", type=int, default=3)
+    keep = sub.add_parser("keep-rate", help="real clips kept by the PD tracker, with and without root assist")
+    keep.add_argument("--caps", default="0,0.05,0.1,0.2,0.3,0.5", help="assist caps (fraction of body weight)")
+    keep.add_argument("--clips", type=int, default=None, help="only this many clips (default: all 52)")
+    keep.add_argument("--seconds", type=float, default=None, help="only the first SECONDS of each clip")
+    keep.add_argument("--per-clip", action="store_true", help="include one row per clip and cap in --json")
+    feasible = sub.add_parser("feasibility", help="tracker-free feasibility of real clips vs impossible edits")
+    feasible.add_argument("--clips", type=int, default=None, help="only this many clips (default: all 52)")
+    feasible.add_argument("--seconds", type=float, default=20.0, help="only the first SECONDS of each clip")
+    feasible.add_argument("--per-clip", action="store_true")
+    for command in (speed, keep, feasible):
+        command.add_argument("--workers", type=int, default=2)
+        command.add_argument("--robot", default=None, help="MJCF (default: the G1 shipped with omg)")
+        command.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    runners = {"speed": (run_speed, _print_speed), "keep-rate": (run_keep_rate, _print_keep)}
+    runners["feasibility"] = (run_feasibility, _print_feasibility)
+    run, show = runners[args.command]
+    report = run(args)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        show(report)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
