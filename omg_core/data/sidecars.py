@@ -1,0 +1,315 @@
+"""Optional per-clip inputs next to a motion file: captions tables and ``<clip>.sidecar.json``.
+
+A sidecar describes a clip's other modalities; every path in it is relative
+to the sidecar's folder; times are seconds of motion time (motion frame 0 is
+t = 0)::
+
+    {
+      "text": [{"start": 0.0, "end": 3.2, "captions": ["a karate front kick"]}],
+      "audio": {"path": "song.ogg", "offset_s": 12.5, "sample_rate": 22050,
+                "features": "clip.audio.npy", "phrase_cuts": [4.0, 8.0]},
+      "human_ref": {"path": "clip.human.npy", "fps": 60.0, "offset_s": 0.0}
+    }
+
+- ``text``: annotation spans (``caption`` may replace ``captions`` for one).
+- ``audio.path`` / ``offset_s``: the audio file and the audio time at motion
+  frame 0 — stored as a reference; ``features``: optional precomputed
+  ``(T, 35)`` float array, row i = motion frame i at the dataset rate;
+  ``phrase_cuts``: music phrase boundaries to segment at.
+- ``human_ref``: ``.npy`` of ``(T, 22, 3)`` (or ``(T, 66)``) world-frame joint
+  positions at ``fps`` (default: the motion file's own rate), human time
+  ``offset_s`` at motion frame 0.
+
+A sidecar that is malformed or names a missing file ("broken link") rejects
+its clip, with the reason in the build report.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from omg_core.data.errors import ClipRejected, SourceError
+from omg_core.data.records import AUDIO_DIM, HUMAN_DIM, AudioRef, TextSpan
+from omg_core.data.validate import check_frame_array
+
+__all__ = [
+    "SIDECAR_SUFFIX",
+    "CaptionEntry",
+    "ClipSidecar",
+    "LoadedSidecar",
+    "file_sha256",
+    "load_sidecar",
+    "read_captions_file",
+    "resample_frames",
+    "sidecar_path",
+]
+
+SIDECAR_SUFFIX = ".sidecar.json"
+
+
+def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+    """Hex SHA-256 of a file's bytes, read in 4 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+# --------------------------------------------------------------------------- captions table
+
+
+@dataclass(frozen=True)
+class CaptionEntry:
+    captions: tuple[str, ...]
+    category: str | None = None
+
+
+def read_captions_file(path: Path) -> dict[str, CaptionEntry]:
+    """A captions table: ``{clip: {"captions": [...], "category": ...}}``, ``{clip: [...]}`` or ``{clip: "..."}``.
+
+    Keys are clip names (file stems, or paths relative to the source folder without suffix).
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise SourceError(f"{path}: cannot read captions file: {exc.strerror or exc}") from exc
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SourceError(f"{path}: captions file is not valid JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise SourceError(f"{path}: expected a JSON object {{clip: {{captions: [...]}}}}, got {type(data).__name__}")
+    entries: dict[str, CaptionEntry] = {}
+    for clip, value in data.items():
+        category = None
+        if isinstance(value, str):
+            captions: Any = [value]
+        elif isinstance(value, list):
+            captions = value
+        elif isinstance(value, dict):
+            captions = value.get("captions", value.get("caption", []))
+            if isinstance(captions, str):
+                captions = [captions]
+            category = value.get("category")
+            if category is not None and not isinstance(category, str):
+                raise SourceError(f"{path}: {clip!r}: field 'category' must be a string, got {category!r}")
+        else:
+            raise SourceError(f"{path}: {clip!r}: expected captions as a string, a list or an object, got {value!r}")
+        if not isinstance(captions, list) or not all(isinstance(c, str) for c in captions):
+            raise SourceError(f"{path}: {clip!r}: field 'captions' must be a list of strings, got {captions!r}")
+        cleaned = tuple(c.strip() for c in captions if c.strip())
+        entries[str(clip)] = CaptionEntry(cleaned, category)
+    return entries
+
+
+# --------------------------------------------------------------------------- sidecar schema
+
+
+class _TextSpanSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    start: float = Field(ge=0.0)
+    end: float
+    captions: list[str] = Field(default_factory=list)
+    caption: str | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> _TextSpanSpec:
+        if self.end <= self.start:
+            raise ValueError(f"end ({self.end}) must be after start ({self.start})")
+        if self.caption is not None:
+            self.captions = [self.caption, *self.captions]
+            self.caption = None
+        if not any(c.strip() for c in self.captions):
+            raise ValueError("a text span needs at least one non-empty caption")
+        return self
+
+
+class _AudioSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    path: str | None = None
+    offset_s: float = 0.0
+    sample_rate: int | None = Field(None, gt=0)
+    features: str | None = None
+    phrase_cuts: list[float] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _check(self) -> _AudioSpec:
+        if self.path is None and self.features is None and not self.phrase_cuts:
+            raise ValueError("audio needs a path, features or phrase_cuts")
+        if any(t < 0 for t in self.phrase_cuts):
+            raise ValueError("phrase_cuts must be times >= 0")
+        return self
+
+
+class _HumanRefSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    path: str
+    fps: float | None = Field(None, gt=0.0)
+    offset_s: float = 0.0
+
+
+class ClipSidecar(BaseModel):
+    """The schema of ``<clip>.sidecar.json``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    text: list[_TextSpanSpec] = Field(default_factory=list)
+    audio: _AudioSpec | None = None
+    human_ref: _HumanRefSpec | None = None
+
+
+def sidecar_path(motion_path: Path) -> Path:
+    """``dir/clip.csv`` -> ``dir/clip.sidecar.json``."""
+    return motion_path.with_name(motion_path.stem + SIDECAR_SUFFIX)
+
+
+def resample_frames(
+    values: np.ndarray, source_fps: float, target_fps: float, num_frames: int, offset_s: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-aligned values ``(T_src, D)`` sampled at motion frames ``k / target_fps + offset_s``, k < num_frames.
+
+    Linear interpolation between source frames; motion frames outside the
+    source's time range get zeros and mask False. Returns ((num_frames, D) float64, (num_frames,) bool).
+    """
+    source = np.asarray(values, dtype=np.float64)
+    position = (np.arange(num_frames, dtype=np.float64) / target_fps + offset_s) * source_fps  # source frame index
+    last = source.shape[0] - 1
+    mask = (position >= -1e-9) & (position <= last + 1e-9)
+    position = np.clip(position, 0.0, max(last, 0))
+    lower = np.floor(position).astype(np.int64)
+    upper = np.minimum(lower + 1, last)
+    frac = (position - lower)[:, None]
+    out = source[lower] * (1.0 - frac) + source[upper] * frac
+    out[~mask] = 0.0
+    return out, mask
+
+
+@dataclass
+class LoadedSidecar:
+    """A sidecar resolved against one clip: spans in frames, arrays aligned with the motion frames."""
+
+    path: Path
+    text_spans: tuple[TextSpan, ...] = ()
+    phrase_cuts: tuple[int, ...] = ()
+    audio: AudioRef | None = None
+    audio_features: np.ndarray | None = None
+    audio_mask: np.ndarray | None = None
+    human: np.ndarray | None = None
+    human_mask: np.ndarray | None = None
+    files: tuple[Path, ...] = ()
+    description: dict[str, Any] | None = None
+
+
+def _resolve(base: Path, relative: str, what: str, sidecar: Path) -> Path:
+    path = (base / relative).resolve()
+    if not path.is_file():
+        raise ClipRejected("broken_link", f"{sidecar}: {what} {relative!r} not found (looked for {path})", column=what)
+    return path
+
+
+def _load_npy(path: Path, what: str) -> np.ndarray:
+    try:
+        array = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise ClipRejected("unreadable", f"{path}: {what} is not a readable .npy array ({exc})", column=what) from exc
+    if not isinstance(array, np.ndarray) or not np.issubdtype(array.dtype, np.floating):
+        kind = array.dtype if isinstance(array, np.ndarray) else type(array).__name__
+        raise ClipRejected("bad_array", f"{path}: {what} must be a floating-point array, got {kind}", column=what)
+    return array
+
+
+def load_sidecar(path: Path, *, num_frames: int, fps: float, motion_source_fps: float) -> LoadedSidecar:
+    """Read and check ``path`` for a clip of ``num_frames`` at ``fps`` (read from a file at ``motion_source_fps``)."""
+    try:
+        spec = ClipSidecar.model_validate_json(path.read_bytes())
+    except OSError as exc:
+        raise ClipRejected("unreadable", f"{path}: cannot read sidecar: {exc.strerror or exc}") from exc
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "(top level)"
+        raise ClipRejected(
+            "sidecar", f"{path}: field {where}: {first['msg']} ({exc.error_count()} problems)", column=where
+        ) from exc
+    base = path.parent
+    loaded = LoadedSidecar(path=path, description=spec.model_dump(mode="json", exclude_none=True))
+    files: list[Path] = [path]
+
+    spans = []
+    for index, span in enumerate(spec.text):
+        start = int(round(span.start * fps))
+        end = min(int(round(span.end * fps)), num_frames)
+        if start >= num_frames or end <= start:
+            raise ClipRejected(
+                "sidecar",
+                f"{path}: text[{index}] [{span.start:g}, {span.end:g}] s lies outside the clip "
+                f"({num_frames} frames = {num_frames / fps:.3f} s)",
+                frame=start,
+                column=f"text[{index}]",
+            )
+        spans.append(TextSpan(start, end, tuple(c.strip() for c in span.captions if c.strip())))
+    loaded.text_spans = tuple(spans)
+
+    if spec.audio is not None:
+        audio = spec.audio
+        loaded.phrase_cuts = tuple(sorted({int(round(t * fps)) for t in audio.phrase_cuts if 0 < t * fps < num_frames}))
+        if audio.path is not None:
+            audio_path = _resolve(base, audio.path, "audio.path", path)
+            files.append(audio_path)
+            loaded.audio = AudioRef(str(audio_path), audio.offset_s, audio.sample_rate, file_sha256(audio_path))
+        if audio.features is not None:
+            features_path = _resolve(base, audio.features, "audio.features", path)
+            files.append(features_path)
+            values = _load_npy(features_path, "audio.features")
+            if values.ndim != 2 or values.shape[1] != AUDIO_DIM:
+                raise ClipRejected(
+                    "bad_array",
+                    f"{features_path}: audio features have shape {tuple(values.shape)}, expected (T, {AUDIO_DIM})",
+                    column="audio.features",
+                )
+            frames = min(values.shape[0], num_frames)
+            padded = np.zeros((num_frames, AUDIO_DIM), dtype=np.float64)
+            padded[:frames] = values[:frames]
+            mask = np.arange(num_frames) < frames
+            loaded.audio_features, loaded.audio_mask = check_frame_array(
+                padded, mask, name="audio.features", dim=AUDIO_DIM, frames=num_frames, source=str(features_path)
+            )
+
+    if spec.human_ref is not None:
+        human_path = _resolve(base, spec.human_ref.path, "human_ref.path", path)
+        files.append(human_path)
+        joints = _load_npy(human_path, "human_ref")
+        if joints.ndim == 3 and joints.shape[1:] == (HUMAN_DIM // 3, 3):
+            joints = joints.reshape(joints.shape[0], HUMAN_DIM)  # (T, 22, 3) -> (T, 66)
+        if joints.ndim != 2 or joints.shape[1] != HUMAN_DIM or joints.shape[0] == 0:
+            raise ClipRejected(
+                "bad_array",
+                f"{human_path}: human reference has shape {tuple(joints.shape)}, expected (T, 22, 3) or (T, 66)",
+                column="human_ref",
+            )
+        if not np.isfinite(joints).all():
+            frame = int(np.flatnonzero(~np.isfinite(joints).all(axis=1))[0])
+            raise ClipRejected(
+                "non_finite", f"{human_path}: human reference: non-finite value at frame {frame}", frame=frame
+            )
+        human_fps = spec.human_ref.fps or motion_source_fps
+        values, mask = resample_frames(joints, human_fps, fps, num_frames, spec.human_ref.offset_s)
+        if not mask.any():
+            raise ClipRejected(
+                "sidecar",
+                f"{human_path}: the human reference ({joints.shape[0]} frames at {human_fps:g} fps, offset "
+                f"{spec.human_ref.offset_s:g} s) does not overlap the motion",
+                column="human_ref",
+            )
+        loaded.human, loaded.human_mask = values.astype(np.float32), mask
+    loaded.files = tuple(files)
+    return loaded

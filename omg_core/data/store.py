@@ -1,0 +1,668 @@
+"""The on-disk dataset: memory-mappable shards, per-clip metadata, segments, statistics and a manifest.
+
+Layout of ``DATASET/`` (format ``omg-dataset``, version :data:`FORMAT_VERSION`)::
+
+    manifest.json            written last: format, omg version, build options, sources (with file hashes),
+                             robot, counts, and size + SHA-256 of every other file below
+    clips.json               one object per clip: id, source, group, split, fps, frames, shard, row,
+                             captions, category, modalities, sidecars, source files, meta
+    segments.npy             int64 (S, 4): clip index, start frame, end frame (exclusive), caption set (-1: none)
+    captions.json            the caption sets segments point at: [["a karate kick", ...], ...]
+    normalizer.safetensors   per-channel μ, σ of the 125-D canonical features of all training windows
+    report.json              rejected clips with reasons, non-fatal findings, dropped segments
+    shards/qpos-00000.npy    float32 (N, 36)   world-frame qpos (root xyz, quat wxyz, 29 joints)
+    shards/world-00000.npy   float32 (N, 125)  world features [p, rot6d, θ, FK links]: canonical-ready
+    shards/audio-00000.npy   float32 (N, 35)   + audio_mask-00000.npy bool (N,)   [only if any clip has audio]
+    shards/human-00000.npy   float32 (N, 66)   + human_mask-00000.npy bool (N,)   [only if any has human_ref]
+
+Clips are stored back to back in a shard (rows ``row .. row + frames``) and
+never straddle two. Shards are plain ``.npy`` files opened with
+``np.load(mmap_mode="r")``; nothing is ever unpickled.
+
+A dataset is written into ``DATASET.partial/`` and moved into place with one
+``os.replace`` after the manifest is written, so ``DATASET/`` either does not
+exist or is complete. :meth:`DatasetStore.open` refuses a directory without a
+manifest and checks every listed file's size and a quick hash (first and last
+MiB) — ``verify="full"`` hashes everything.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from omg_core._version import __version__
+from omg_core.data.errors import DatasetError, DatasetIncompleteError
+from omg_core.data.records import AUDIO_DIM, HUMAN_DIM
+from omg_core.data.validate import BuildReport
+from omg_core.motion.features import FEATURE_DIM
+from omg_core.motion.g1 import QPOS_DIM
+from omg_core.motion.io import atomic_write
+from omg_core.motion.normalizer import Normalizer
+
+__all__ = [
+    "CAPTIONS_FILE",
+    "CLIPS_FILE",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "MANIFEST_FILE",
+    "NORMALIZER_FILE",
+    "REPORT_FILE",
+    "SEGMENTS_FILE",
+    "SHARD_KINDS",
+    "SPLITS",
+    "ClipArrays",
+    "DatasetStore",
+    "StagedClip",
+    "file_record",
+    "partial_dir",
+    "quick_sha256",
+    "window_counts",
+    "write_dataset",
+    "write_json_atomic",
+    "write_npy_atomic",
+]
+
+FORMAT = "omg-dataset"
+FORMAT_VERSION = 1
+MANIFEST_FILE = "manifest.json"
+CLIPS_FILE = "clips.json"
+SEGMENTS_FILE = "segments.npy"
+CAPTIONS_FILE = "captions.json"
+NORMALIZER_FILE = "normalizer.safetensors"
+REPORT_FILE = "report.json"
+SHARDS_DIR = "shards"
+SPLITS: tuple[str, ...] = ("train", "val")
+# kind -> (dtype, channels or None for a per-frame flag)
+SHARD_KINDS: dict[str, tuple[str, int | None]] = {
+    "qpos": ("float32", QPOS_DIM),
+    "world": ("float32", FEATURE_DIM),
+    "audio": ("float32", AUDIO_DIM),
+    "audio_mask": ("bool", None),
+    "human": ("float32", HUMAN_DIM),
+    "human_mask": ("bool", None),
+}
+_QUICK_BYTES = 1 << 20
+
+
+# --------------------------------------------------------------------------- files
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    text = json.dumps(data, indent=1, sort_keys=False, allow_nan=False, ensure_ascii=False) + "\n"
+    with atomic_write(path) as handle:
+        handle.write(text.encode("utf-8"))
+
+
+def write_npy_atomic(path: Path, array: np.ndarray) -> None:
+    with atomic_write(path) as handle:
+        np.save(handle, np.ascontiguousarray(array), allow_pickle=False)
+
+
+def quick_sha256(path: Path) -> str:
+    """SHA-256 of (size, first MiB, last MiB): catches truncation and most damage without reading everything."""
+    size = path.stat().st_size
+    digest = hashlib.sha256(str(size).encode("ascii"))
+    with open(path, "rb") as handle:
+        digest.update(handle.read(_QUICK_BYTES))
+        if size > _QUICK_BYTES:
+            handle.seek(max(_QUICK_BYTES, size - _QUICK_BYTES))
+            digest.update(handle.read(_QUICK_BYTES))
+    return digest.hexdigest()
+
+
+def file_record(path: Path) -> dict[str, Any]:
+    """Size, full and quick SHA-256 of one file, as the manifest lists it."""
+    from omg_core.data.sidecars import file_sha256
+
+    return {"size": path.stat().st_size, "sha256": file_sha256(path), "quick_sha256": quick_sha256(path)}
+
+
+def partial_dir(out: Path) -> Path:
+    """Where a build of ``out`` works until it is complete: ``<out>.partial``."""
+    out = Path(out)
+    return out.with_name(out.name + ".partial")
+
+
+def shard_name(kind: str, index: int) -> str:
+    return f"{SHARDS_DIR}/{kind}-{index:05d}.npy"
+
+
+def window_counts(lengths: np.ndarray, window: int, stride: int = 1) -> np.ndarray:
+    """Windows of ``window`` frames at ``stride`` in segments of ``lengths`` frames: ``max(0, (L − w) // s + 1)``."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    return np.where(lengths >= window, (lengths - window) // stride + 1, 0)
+
+
+# --------------------------------------------------------------------------- the store
+
+
+class DatasetStore:
+    """An opened dataset: metadata in memory, shards memory-mapped on first use (per process).
+
+    Build one with :meth:`open`. Per-clip arrays are numpy int64 vectors indexed
+    by clip number: ``clip_shard``, ``clip_row``, ``clip_frames``, ``clip_split``
+    (index into :data:`SPLITS`), ``clip_source`` (index into ``source_names``).
+    """
+
+    def __init__(
+        self,
+        root: Path,
+        manifest: dict[str, Any],
+        clips: list[dict[str, Any]],
+        segments: np.ndarray,
+        caption_sets: list[list[str]],
+    ) -> None:
+        self.root = Path(root)
+        self.manifest = manifest
+        self._clips: list[dict[str, Any]] | None = clips
+        self.segments = np.asarray(segments, dtype=np.int64).reshape(-1, 4)  # (S, 4)
+        self.caption_sets = caption_sets
+        self.clip_ids: list[str] = [c["id"] for c in clips]
+        self.clip_index: dict[str, int] = {cid: i for i, cid in enumerate(self.clip_ids)}
+        self.source_names: list[str] = sorted({c["source"] for c in clips})
+        source_number = {name: i for i, name in enumerate(self.source_names)}
+        self.clip_source = np.array([source_number[c["source"]] for c in clips], dtype=np.int64)
+        self.clip_shard = np.array([c["shard"] for c in clips], dtype=np.int64)
+        self.clip_row = np.array([c["row"] for c in clips], dtype=np.int64)
+        self.clip_frames = np.array([c["frames"] for c in clips], dtype=np.int64)
+        self.clip_split = np.array([SPLITS.index(c["split"]) for c in clips], dtype=np.int64)
+        self.num_shards = int(manifest.get("num_shards", 0))
+        self.shard_kinds: tuple[str, ...] = tuple(manifest.get("shard_kinds", ("qpos", "world")))
+        self._mapped: dict[tuple[str, int], np.ndarray] = {}
+        self._normalizer: Normalizer | None = None
+
+    # ----------------------------------------------------------------- opening
+
+    @classmethod
+    def open(cls, root: str | os.PathLike[str], verify: Literal["none", "quick", "full"] = "quick") -> DatasetStore:
+        """Open a complete dataset; raise :class:`DatasetIncompleteError` for a half-built or damaged one."""
+        root = Path(root)
+        if not root.is_dir():
+            hint = ""
+            if partial_dir(root).is_dir():
+                hint = f" (an unfinished build is in {partial_dir(root)}: rerun the same `omg data build` to resume)"
+            raise DatasetError(f"{root}: no such dataset directory{hint}")
+        manifest_path = root / MANIFEST_FILE
+        if not manifest_path.is_file():
+            if root.name.endswith(".partial"):
+                raise DatasetIncompleteError(
+                    f"{root}: an unfinished build directory (no {MANIFEST_FILE}); rerun `omg data build` to resume it"
+                )
+            raise DatasetIncompleteError(f"{root}: no {MANIFEST_FILE}: not a (complete) OMG dataset")
+        try:
+            manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise DatasetIncompleteError(f"{manifest_path}: unreadable manifest ({exc})") from exc
+        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+            raise DatasetError(f"{manifest_path}: field 'format' is not {FORMAT!r}: not an OMG dataset")
+        version = manifest.get("format_version")
+        if version != FORMAT_VERSION:
+            raise DatasetError(
+                f"{manifest_path}: format_version {version!r}, this omg ({__version__}) reads {FORMAT_VERSION}"
+            )
+        if manifest.get("complete") is not True:
+            raise DatasetIncompleteError(f"{manifest_path}: the manifest does not mark the dataset complete")
+        files = manifest.get("files")
+        if not isinstance(files, dict) or not files:
+            raise DatasetIncompleteError(f"{manifest_path}: field 'files' is missing or empty")
+        if verify != "none":
+            for name, record in files.items():
+                _verify_file(root, name, record, full=verify == "full")
+        clips = _read_json(root / CLIPS_FILE)
+        caption_sets = _read_json(root / CAPTIONS_FILE)
+        segments = np.load(root / SEGMENTS_FILE, allow_pickle=False)
+        if segments.ndim != 2 or segments.shape[1] != 4 or segments.dtype != np.int64:
+            raise DatasetError(f"{root / SEGMENTS_FILE}: expected int64 (S, 4), got {segments.dtype} {segments.shape}")
+        store = cls(root, manifest, clips, segments, caption_sets)
+        store._check_consistency()
+        return store
+
+    def _check_consistency(self) -> None:
+        counts = self.manifest.get("counts", {})
+        if counts.get("clips") != len(self.clips) or counts.get("segments") != len(self.segments):
+            raise DatasetIncompleteError(
+                f"{self.root}: {len(self.clips)} clips / {len(self.segments)} segments on disk, the manifest says "
+                f"{counts.get('clips')} / {counts.get('segments')}"
+            )
+        if len(self.segments) and (self.segments[:, 0].max() >= len(self.clips) or self.segments[:, 0].min() < 0):
+            raise DatasetError(f"{self.root / SEGMENTS_FILE}: a segment names a clip that does not exist")
+
+    # ----------------------------------------------------------------- properties
+
+    @property
+    def fps(self) -> float:
+        return float(self.manifest["fps"])
+
+    @property
+    def history(self) -> int:
+        return int(self.manifest["window"]["history"])
+
+    @property
+    def future(self) -> int:
+        return int(self.manifest["window"]["future"])
+
+    @property
+    def window_length(self) -> int:
+        return self.history + self.future
+
+    @property
+    def has_audio(self) -> bool:
+        return "audio" in self.shard_kinds
+
+    @property
+    def has_human(self) -> bool:
+        return "human" in self.shard_kinds
+
+    @property
+    def normalizer(self) -> Normalizer:
+        if self._normalizer is None:
+            self._normalizer = Normalizer.load(self.root / NORMALIZER_FILE, num_channels=FEATURE_DIM)
+        return self._normalizer
+
+    def report(self) -> BuildReport:
+        return BuildReport.from_dict(_read_json(self.root / REPORT_FILE))
+
+    # ----------------------------------------------------------------- arrays
+
+    def shard(self, kind: str, index: int) -> np.ndarray:
+        """Shard ``index`` of ``kind`` (see :data:`SHARD_KINDS`), memory-mapped read-only."""
+        key = (kind, index)
+        array = self._mapped.get(key)
+        if array is None:
+            if kind not in self.shard_kinds:
+                raise DatasetError(f"{self.root}: this dataset has no {kind!r} data")
+            array = np.load(self.root / shard_name(kind, index), mmap_mode="r", allow_pickle=False)
+            self._mapped[key] = array
+        return array
+
+    def clip_array(self, kind: str, clip: int | str) -> np.ndarray:
+        """One clip's rows of a shard kind (a read-only view, no copy): e.g. ``clip_array("qpos", "g1-moves/x")``."""
+        number = self.clip_index[clip] if isinstance(clip, str) else int(clip)
+        row, frames = int(self.clip_row[number]), int(self.clip_frames[number])
+        return self.shard(kind, int(self.clip_shard[number]))[row : row + frames]
+
+    @property
+    def clips(self) -> list[dict[str, Any]]:
+        """Per-clip metadata (``clips.json``); read again on first use after unpickling."""
+        if self._clips is None:
+            self._clips = _read_json(self.root / CLIPS_FILE)
+        return self._clips
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_mapped"] = {}  # memory maps are reopened in each worker, never pickled
+        state["_clips"] = None  # windows need only the arrays; workers stay small
+        return state
+
+    # ----------------------------------------------------------------- summary
+
+    def split_clips(self, split: str) -> np.ndarray:
+        return np.flatnonzero(self.clip_split == SPLITS.index(split))
+
+    def summary(self) -> dict[str, Any]:
+        """Clips, hours, windows, modalities, split sizes and rejections (what ``omg data info`` shows)."""
+        seg_clip, seg_len = self.segments[:, 0], self.segments[:, 2] - self.segments[:, 1]
+        windows = window_counts(seg_len, self.window_length)
+        splits = {}
+        for number, name in enumerate(SPLITS):
+            clips = self.clip_split == number
+            in_split = clips[seg_clip] if len(seg_clip) else np.zeros(0, dtype=bool)
+            splits[name] = {
+                "clips": int(clips.sum()),
+                "frames": int(self.clip_frames[clips].sum()),
+                "hours": float(self.clip_frames[clips].sum() / self.fps / 3600.0),
+                "segments": int(in_split.sum()),
+                "windows": int(windows[in_split].sum()),
+            }
+        sources = {}
+        for number, name in enumerate(self.source_names):
+            clips = self.clip_source == number
+            sources[name] = {
+                "clips": int(clips.sum()),
+                "hours": float(self.clip_frames[clips].sum() / self.fps / 3600.0),
+                "windows": int(windows[clips[seg_clip]].sum()) if len(seg_clip) else 0,
+            }
+        modalities = {
+            "text": {
+                "clips": sum(1 for c in self.clips if c["modalities"]["text"]),
+                "segments": int((self.segments[:, 3] >= 0).sum()),
+                "windows": int(windows[self.segments[:, 3] >= 0].sum()),
+            },
+            "audio": {
+                "clips": sum(1 for c in self.clips if c["modalities"]["audio_frames"] > 0),
+                "frames": int(sum(c["modalities"]["audio_frames"] for c in self.clips)),
+                "references": sum(1 for c in self.clips if c["modalities"]["audio_ref"]),
+            },
+            "human_ref": {
+                "clips": sum(1 for c in self.clips if c["modalities"]["human_frames"] > 0),
+                "frames": int(sum(c["modalities"]["human_frames"] for c in self.clips)),
+            },
+        }
+        report = self.manifest.get("report", {})
+        return {
+            "path": str(self.root),
+            "format": f"{FORMAT} v{self.manifest['format_version']}",
+            "omg_version": self.manifest.get("omg_version"),
+            "created": self.manifest.get("created"),
+            "fps": self.fps,
+            "window": {"history": self.history, "future": self.future},
+            "clips": len(self.clips),
+            "frames": int(self.clip_frames.sum()),
+            "hours": float(self.clip_frames.sum() / self.fps / 3600.0),
+            "segments": len(self.segments),
+            "windows": int(windows.sum()),
+            "splits": splits,
+            "sources": sources,
+            "modalities": modalities,
+            "rejected": report.get("num_rejected", 0),
+            "rejection_counts": report.get("rejection_counts", {}),
+            "dropped_segments": report.get("num_dropped_segments", 0),
+            "shards": self.num_shards,
+            "bytes": int(sum(r["size"] for r in self.manifest.get("files", {}).values())),
+            "build_options": self.manifest.get("build_options"),
+        }
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise DatasetIncompleteError(f"{path}: missing") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path}: unreadable ({exc})") from exc
+
+
+def _verify_file(root: Path, name: str, record: dict[str, Any], *, full: bool) -> None:
+    path = root / name
+    if not path.is_file():
+        raise DatasetIncompleteError(f"{path}: listed in the manifest but missing")
+    size = path.stat().st_size
+    if size != record.get("size"):
+        raise DatasetIncompleteError(f"{path}: {size} bytes, the manifest says {record.get('size')} (truncated?)")
+    if full:
+        from omg_core.data.sidecars import file_sha256
+
+        if file_sha256(path) != record.get("sha256"):
+            raise DatasetIncompleteError(f"{path}: content hash differs from the manifest (file changed)")
+    elif quick_sha256(path) != record.get("quick_sha256"):
+        raise DatasetIncompleteError(f"{path}: content differs from the manifest (file changed)")
+
+
+# --------------------------------------------------------------------------- writing
+
+
+@dataclass
+class ClipArrays:
+    """What one clip stores; ``audio``/``human`` and their masks may be None (zeros, False on disk)."""
+
+    qpos: np.ndarray  # (T, 36) float32
+    world: np.ndarray  # (T, 125) float32
+    audio: np.ndarray | None = None  # (T, 35) float32
+    audio_mask: np.ndarray | None = None  # (T,) bool
+    human: np.ndarray | None = None  # (T, 66) float32
+    human_mask: np.ndarray | None = None  # (T,) bool
+
+
+@dataclass
+class StagedClip:
+    """A clip ready to be stored: its metadata (without placement) and how to get its arrays."""
+
+    meta: dict[str, Any]
+    arrays: Callable[[], ClipArrays]
+
+
+def _place(frames: Sequence[int], shard_frames: int) -> list[tuple[int, int]]:
+    """(shard, row) of each clip: back to back, a new shard when the next clip would not fit."""
+    placements, shard, row = [], 0, 0
+    for count in frames:
+        if row and row + count > shard_frames:
+            shard, row = shard + 1, 0
+        placements.append((shard, row))
+        row += count
+    return placements
+
+
+def _write_shards(
+    root: Path, clips: Sequence[StagedClip], placements: list[tuple[int, int]], kinds: tuple[str, ...]
+) -> int:
+    num_shards = (placements[-1][0] + 1) if placements else 0
+    (root / SHARDS_DIR).mkdir(parents=True, exist_ok=True)
+    for shard in range(num_shards):
+        members = [i for i, (s, _) in enumerate(placements) if s == shard]
+        rows = sum(int(clips[i].meta["frames"]) for i in members)
+        outputs: dict[str, tuple[Path, np.ndarray]] = {}
+        for kind in kinds:
+            dtype, channels = SHARD_KINDS[kind]
+            final = root / shard_name(kind, shard)
+            temp = final.with_name(f".{final.name}.{uuid.uuid4().hex}.tmp")
+            shape = (rows, channels) if channels is not None else (rows,)
+            outputs[kind] = (temp, np.lib.format.open_memmap(temp, mode="w+", dtype=dtype, shape=shape))
+        try:
+            for i in members:
+                row, frames = placements[i][1], int(clips[i].meta["frames"])
+                arrays = clips[i].arrays()
+                for kind, (_, target) in outputs.items():
+                    value = getattr(arrays, kind)
+                    if value is None:
+                        target[row : row + frames] = 0  # absent modality: zeros, mask False
+                    else:
+                        target[row : row + frames] = value
+            for kind, (temp, target) in outputs.items():
+                target.flush()
+                del target
+                os.replace(temp, root / shard_name(kind, shard))
+        finally:
+            for temp, _ in outputs.values():
+                with contextlib.suppress(FileNotFoundError):
+                    temp.unlink()
+    return num_shards
+
+
+def write_dataset(
+    out: Path,
+    *,
+    clips: Sequence[StagedClip],
+    segments: np.ndarray,
+    caption_sets: list[list[str]],
+    report: BuildReport,
+    manifest: dict[str, Any],
+    shard_frames: int,
+    stats_max_windows: int | None,
+    overwrite: bool = False,
+    on_stage: Callable[[str], None] | None = None,
+) -> Path:
+    """Write a complete dataset into ``<out>.partial`` and move it to ``out``.
+
+    ``manifest`` holds the caller's fields (build options, sources, robot,
+    window, fps); this adds counts, file records and the completion flag.
+    Anything already in ``<out>.partial`` other than a ``cache/`` folder is
+    replaced. Returns ``out``.
+    """
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise DatasetError(f"{out}: already exists (pass overwrite / --overwrite to replace it)")
+    if not clips:
+        raise DatasetError(f"{out}: no clip passed validation; nothing to write (see the rejections)")
+    stage = on_stage or (lambda name: None)
+    work = partial_dir(out)
+    work.mkdir(parents=True, exist_ok=True)
+    for stale in (MANIFEST_FILE, SHARDS_DIR):
+        target = work / stale
+        if target.is_dir():
+            shutil.rmtree(target)
+        elif target.exists():
+            target.unlink()
+
+    stage("shards")
+    has_audio = any(int(c.meta["modalities"]["audio_frames"]) > 0 for c in clips)
+    has_human = any(int(c.meta["modalities"]["human_frames"]) > 0 for c in clips)
+    kinds = (
+        ("qpos", "world")
+        + (("audio", "audio_mask") if has_audio else ())
+        + (("human", "human_mask") if has_human else ())
+    )
+    placements = _place([int(c.meta["frames"]) for c in clips], shard_frames)
+    num_shards = _write_shards(work, clips, placements, kinds)
+    metas = [{**c.meta, "shard": s, "row": r} for c, (s, r) in zip(clips, placements)]
+
+    segments = np.asarray(segments, dtype=np.int64).reshape(-1, 4)  # (S, 4)
+    write_json_atomic(work / CLIPS_FILE, metas)
+    write_npy_atomic(work / SEGMENTS_FILE, segments)
+    write_json_atomic(work / CAPTIONS_FILE, caption_sets)
+    report_dict = report.to_dict()
+    write_json_atomic(work / REPORT_FILE, report_dict)
+
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "omg_version": __version__,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        **manifest,
+        "num_shards": num_shards,
+        "shard_kinds": list(kinds),
+        "report": {
+            k: report_dict[k] for k in ("num_rejected", "rejection_counts", "num_issues", "num_dropped_segments")
+        },
+    }
+    manifest["counts"] = {"clips": len(metas), "segments": int(segments.shape[0])}
+    store = DatasetStore(work, manifest, metas, segments, caption_sets)
+
+    stage("statistics")
+    from omg_core.data.windows import feature_statistics  # windows builds on this module
+
+    accumulator, used = feature_statistics(store, split="train", max_windows=stats_max_windows)
+    Normalizer(accumulator.mean, accumulator.std, count=accumulator.count).save(work / NORMALIZER_FILE)
+    summary = store.summary()
+    manifest["counts"].update(
+        {
+            "frames": summary["frames"],
+            "hours": summary["hours"],
+            "windows": {name: summary["splits"][name]["windows"] for name in SPLITS},
+            "split_clips": {name: summary["splits"][name]["clips"] for name in SPLITS},
+        }
+    )
+    manifest["normalizer"] = {"split": "train", "windows": used, "frames": accumulator.count}
+
+    stage("manifest")
+    names = [CLIPS_FILE, SEGMENTS_FILE, CAPTIONS_FILE, REPORT_FILE, NORMALIZER_FILE]
+    names += [shard_name(kind, shard) for shard in range(num_shards) for kind in kinds]
+    manifest["files"] = {name: file_record(work / name) for name in names}
+    manifest["complete"] = True
+    write_json_atomic(work / MANIFEST_FILE, manifest)
+    finish_partial(work, out, overwrite=overwrite)
+    return out
+
+
+def finish_partial(work: Path, out: Path, *, overwrite: bool) -> None:
+    """Drop the build cache and move a finished ``work`` directory to ``out`` (replacing it if allowed)."""
+    cache = work / "cache"
+    if cache.exists():
+        shutil.rmtree(cache)
+    # Temp files are created 0600; a dataset is meant to be shared like any other output.
+    umask = os.umask(0)
+    os.umask(umask)
+    for path in work.rglob("*"):
+        if path.is_file():
+            path.chmod(0o666 & ~umask)
+    old = None
+    if out.exists():
+        if not overwrite:
+            raise DatasetError(f"{out}: already exists (pass overwrite / --overwrite to replace it)")
+        old = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
+        os.replace(out, old)
+    os.replace(work, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def subset_dataset(
+    dataset: str | os.PathLike[str] | DatasetStore,
+    out: str | os.PathLike[str],
+    keep: Sequence[str],
+    *,
+    rejected: Sequence[Any] = (),
+    step: str = "subset",
+    details: dict[str, Any] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """A new dataset at ``out`` with only the clips ``keep`` of ``dataset`` (e.g. after a simulation filter).
+
+    Clips keep their splits, segments and captions; shards are rewritten and the
+    normalizer is recomputed on the remaining training windows. Every clip left
+    out is reported: ``rejected`` (:class:`~omg_core.data.records.Rejection`, with
+    the step's own kinds and reasons) explains some; any other clip left out is
+    recorded with kind ``step``. The manifest names the parent dataset and ``details``.
+    """
+    from omg_core.data.records import Rejection
+
+    store = dataset if isinstance(dataset, DatasetStore) else DatasetStore.open(dataset)
+    keep_set = set(keep)
+    unknown = sorted(keep_set - set(store.clip_ids))
+    if unknown:
+        raise DatasetError(f"{store.root}: no such clips: {unknown[:5]}{' ...' if len(unknown) > 5 else ''}")
+    explained = {r.clip for r in rejected}
+    report = store.report()
+    report.rejected.extend(rejected)
+    for clip_id in store.clip_ids:
+        if clip_id not in keep_set and clip_id not in explained:
+            source = store.clips[store.clip_index[clip_id]]["source"]
+            report.rejected.append(Rejection(clip_id, source, str(store.root), step, f"removed by {step}"))
+    kept = [n for n, clip_id in enumerate(store.clip_ids) if clip_id in keep_set]
+    renumber = {old: new for new, old in enumerate(kept)}
+
+    def arrays(number: int) -> ClipArrays:
+        def load(kind: str) -> np.ndarray | None:
+            return store.clip_array(kind, number) if kind in store.shard_kinds else None
+
+        return ClipArrays(
+            qpos=load("qpos"),
+            world=load("world"),
+            audio=load("audio"),
+            audio_mask=load("audio_mask"),
+            human=load("human"),
+            human_mask=load("human_mask"),
+        )
+
+    staged = [
+        StagedClip({k: v for k, v in store.clips[n].items() if k not in ("shard", "row")}, lambda n=n: arrays(n))
+        for n in kept
+    ]
+    rows = store.segments[np.isin(store.segments[:, 0], kept)].copy()
+    rows[:, 0] = [renumber[int(c)] for c in rows[:, 0]]
+    parent = store.manifest
+    options = parent.get("build_options", {})
+    manifest = {
+        key: parent[key] for key in ("build_options", "sources", "robot", "fps", "window", "split") if key in parent
+    }
+    manifest["derived_from"] = {
+        "path": str(store.root.resolve()),
+        "manifest_sha256": hashlib.sha256((store.root / MANIFEST_FILE).read_bytes()).hexdigest(),
+        "step": step,
+        "details": details or {},
+        "kept_clips": len(kept),
+        "removed_clips": len(store.clips) - len(kept),
+    }
+    manifest["build_key"] = hashlib.sha256(json.dumps(manifest, sort_keys=True).encode("utf-8")).hexdigest()
+    return write_dataset(
+        Path(out),
+        clips=staged,
+        segments=rows,
+        caption_sets=store.caption_sets,
+        report=report,
+        manifest=manifest,
+        shard_frames=int(options.get("shard_frames", 1 << 22)),
+        stats_max_windows=options.get("stats_max_windows", 100_000),
+        overwrite=overwrite,
+    )

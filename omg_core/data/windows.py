@@ -1,0 +1,345 @@
+"""Training windows: exhaustive stride-1 enumeration and batched, vectorized assembly.
+
+A window is ``history + future`` consecutive frames (10 + 60 by default) inside
+one segment; window ``i`` of a split is ``(segment, start)`` found by binary
+search over cumulative per-segment counts — nothing is materialized, and a
+window is only a row range of a memory-mapped shard.
+
+Batches are built in one vectorized step (:meth:`WindowDataset.get_batch`):
+gather the rows of all windows from the shards, canonicalize them by their
+anchors (the last history frame) and normalize, all with a few fused tensor
+passes (:mod:`omg_core.data.canonical`). A ``DataLoader`` gets that path
+through ``__getitems__``; pass ``collate_fn=dataset.collate`` (or use
+:meth:`WindowDataset.loader`)::
+
+    dataset = WindowDataset("data/g1", split="train")
+    loader = dataset.loader(batch_size=256, shuffle=True, num_workers=2)
+    batch = next(iter(loader))   # batch["future"]: [256, 60, 125] normalized canonical features
+
+Batch keys (the trainer's contract): ``history`` [B,10,125], ``future`` [B,60,125]
+(float32, normalized, canonical in the anchor frame), ``qpos`` [B,70,36]
+(world frame), ``anchor_qpos`` [B,36], ``text`` list[str] ("" if none),
+``text_mask`` bool [B], ``audio`` [B,60,35] + ``audio_mask`` bool [B,60] (if
+the dataset has audio features anywhere), ``human_ref`` [B,60,66] canonicalized
+by the same anchor + ``human_ref_mask`` bool [B,60] (if it has human
+references anywhere), ``clip`` list[str], ``start`` int64 [B] (clip frame of
+the window's first history frame), ``source`` list[str].
+
+Captions: a segment may have several. By default sample ``i`` of epoch ``e``
+uses caption ``splitmix64(seed, e, i) mod n`` — deterministic, identical in
+every DataLoader worker, different per epoch (call :meth:`WindowDataset.set_epoch`).
+Given a ``torch.Generator``, captions are drawn uniformly from it instead.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader, Dataset, get_worker_info
+
+from omg_core.data.canonical import human_canonicalizer, motion_canonicalizer
+from omg_core.data.errors import DatasetError
+from omg_core.data.store import SPLITS, DatasetStore, window_counts
+from omg_core.errors import ConfigError
+from omg_core.motion.features import FEATURE_DIM
+from omg_core.motion.normalizer import FeatureStatsAccumulator
+
+__all__ = ["WindowDataset", "WindowIndex", "collate_windows", "feature_statistics", "gather_rows"]
+
+Split = Literal["train", "val", "all"]
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+class WindowIndex:
+    """All windows of one split: window ``i`` -> (segment, start frame in its clip).
+
+    Windows of a segment are consecutive indices; ``offsets[k]`` is the first
+    window of the k-th segment in ``segment_ids``.
+    """
+
+    def __init__(self, store: DatasetStore, split: Split = "train", stride: int = 1) -> None:
+        if split not in (*SPLITS, "all"):
+            raise ConfigError(f"split must be one of {', '.join((*SPLITS, 'all'))}, got {split!r}")
+        if stride < 1:
+            raise ConfigError(f"stride must be >= 1, got {stride}")
+        self.store, self.split, self.stride = store, split, stride
+        segments = store.segments
+        counts = window_counts(segments[:, 2] - segments[:, 1], store.window_length, stride)
+        keep = counts > 0
+        if split != "all" and len(segments):
+            keep &= store.clip_split[segments[:, 0]] == SPLITS.index(split)
+        self.segment_ids = np.flatnonzero(keep)  # (K,) rows of store.segments
+        self.counts = counts[self.segment_ids]  # (K,)
+        self.offsets = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)  # (K + 1,)
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def locate(self, indices: np.ndarray | Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Window indices (B,) -> (segment row (B,), clip-relative start frame (B,))."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)  # any shape -> (B,)
+        total = len(self)
+        if idx.size and (idx.min() < -total or idx.max() >= total):
+            bad = int(idx[(idx < -total) | (idx >= total)][0])
+            raise IndexError(f"window index {bad} out of range for {total} windows ({self.split} split)")
+        idx = np.where(idx < 0, idx + total, idx)
+        position = np.searchsorted(self.offsets, idx, side="right") - 1
+        segment = self.segment_ids[position]
+        start = self.store.segments[segment, 1] + (idx - self.offsets[position]) * self.stride
+        return segment, start
+
+    def segment_windows(self, position: int) -> range:
+        """Window indices of the ``position``-th segment of this split."""
+        return range(int(self.offsets[position]), int(self.offsets[position + 1]))
+
+
+def gather_rows(
+    store: DatasetStore, kind: str, shards: np.ndarray, rows: np.ndarray, length: int, out: Tensor | None = None
+) -> Tensor:
+    """Rows ``rows[b] .. rows[b] + length`` of shard ``shards[b]`` of ``kind`` -> tensor (B, length, ...).
+
+    Written into ``out`` (contiguous, the right shape and dtype) when given.
+    """
+    offsets = np.arange(length, dtype=np.int64)
+    first = store.shard(kind, int(shards[0]) if shards.size else 0)
+    shape = (rows.size, length) + first.shape[1:]
+    if out is None:
+        out = torch.from_numpy(np.empty(shape, dtype=first.dtype))
+    target = out.numpy()
+    if shards.size and (shards == shards[0]).all():
+        flat = target.reshape((rows.size * length,) + first.shape[1:])  # (B, length, ...) -> (B * length, ...)
+        # mode="clip" writes straight into ``out`` (mode="raise" buffers); rows come from validated windows
+        np.take(first, (rows[:, None] + offsets).reshape(-1), axis=0, out=flat, mode="clip")
+        return out
+    for shard in np.unique(shards):
+        members = np.flatnonzero(shards == shard)
+        target[members] = np.take(store.shard(kind, int(shard)), rows[members][:, None] + offsets, axis=0)
+    return out
+
+
+def _empty(shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
+    """An output tensor; in a DataLoader worker it is allocated in shared memory, so sending it costs no copy.
+
+    Uses the storage constructor ``default_collate`` uses for the same purpose
+    (half the cost of ``share_memory_()``, which copies), falling back to it.
+    """
+    if get_worker_info() is None:
+        return torch.empty(shape, dtype=dtype)
+    numel = math.prod(shape)
+    new_shared = getattr(torch.UntypedStorage, "_new_shared", None)
+    if new_shared is None:
+        return torch.empty(shape, dtype=dtype).share_memory_()
+    storage = new_shared(numel * dtype.itemsize)
+    return torch.empty(0, dtype=dtype).set_(storage, 0, shape)
+
+
+def _splitmix64(*parts: np.ndarray | int) -> np.ndarray:
+    """A well-mixed uint64 per element of the broadcast ``parts`` (wrapping arithmetic)."""
+    with np.errstate(over="ignore"):
+        x = np.zeros(np.broadcast(*[np.asarray(p) for p in parts]).shape, dtype=np.uint64)
+        for part in parts:
+            value = np.asarray(part, dtype=np.int64).astype(np.uint64)
+            x = (x ^ value) * _GOLDEN + np.uint64(0x632BE59BD9B4E019)
+            x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+            x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+            x = x ^ (x >> np.uint64(31))
+    return x
+
+
+def collate_windows(batch: Mapping[str, Any] | Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Collate for :class:`WindowDataset`: a batch from ``__getitems__`` passes through; single windows are stacked."""
+    if isinstance(batch, Mapping):
+        return dict(batch)
+    if not batch:
+        raise ValueError("cannot collate an empty batch")
+    keys = list(batch[0])
+    out: dict[str, Any] = {}
+    for key in keys:
+        values = [item[key] for item in batch]
+        if isinstance(values[0], Tensor):
+            out[key] = torch.stack(values)
+        else:
+            out[key] = list(values)
+    for item in batch[1:]:
+        if list(item) != keys:
+            raise ValueError(f"windows with different keys in one batch: {keys} vs {list(item)}")
+    return out
+
+
+class WindowDataset(Dataset):
+    """The windows of one split of a built dataset (see the module docstring for the batch layout).
+
+    Args:
+        dataset: a dataset directory (opened with :meth:`DatasetStore.open`) or an open store.
+        split: ``train``, ``val`` or ``all``.
+        normalize: normalize ``history``/``future`` with the dataset's normalizer (``self.normalizer``).
+        caption_seed: seed of the deterministic caption choice.
+        generator: draw captions from this generator instead (not reproducible across worker counts).
+        stride: enumerate every ``stride``-th window (1: exhaustive).
+        verify: how :meth:`DatasetStore.open` checks the files.
+    """
+
+    def __init__(
+        self,
+        dataset: str | os.PathLike[str] | DatasetStore,
+        split: Split = "train",
+        *,
+        normalize: bool = True,
+        caption_seed: int = 0,
+        generator: torch.Generator | None = None,
+        stride: int = 1,
+        verify: Literal["none", "quick", "full"] = "quick",
+    ) -> None:
+        self.store = dataset if isinstance(dataset, DatasetStore) else DatasetStore.open(dataset, verify=verify)
+        self.split = split
+        self.index = WindowIndex(self.store, split, stride)
+        self.normalizer = self.store.normalizer
+        self.normalize = normalize
+        self.caption_seed = int(caption_seed)
+        self.generator = generator
+        self.epoch = 0
+        self.history, self.future = self.store.history, self.store.future
+        if normalize:
+            self._motion = motion_canonicalizer(self.normalizer.mean, self.normalizer.std)
+        else:
+            self._motion = motion_canonicalizer()
+        self._human = human_canonicalizer()
+
+    # ----------------------------------------------------------------- Dataset API
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Choose the epoch whose captions the deterministic choice gives."""
+        self.epoch = int(epoch)
+
+    @property
+    def has_audio(self) -> bool:
+        return self.store.has_audio
+
+    @property
+    def has_human_ref(self) -> bool:
+        return self.store.has_human
+
+    @property
+    def sources(self) -> list[str]:
+        return list(self.store.source_names)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        """One window, without the batch dimension (``text`` a str, ``text_mask`` / ``start`` 0-d tensors)."""
+        batch = self.get_batch([int(index)])
+        return {key: (value[0] if isinstance(value, (Tensor, list)) else value) for key, value in batch.items()}
+
+    def __getitems__(self, indices: Sequence[int]) -> dict[str, Any]:
+        """A whole batch at once: ``DataLoader`` calls this when it exists (``collate_fn`` then passes it on)."""
+        return self.get_batch(indices)
+
+    collate = staticmethod(collate_windows)
+
+    def loader(self, batch_size: int, *, shuffle: bool = False, **kwargs: Any) -> DataLoader:
+        """A ``DataLoader`` over this dataset with the batched path and :func:`collate_windows`."""
+        kwargs.setdefault("persistent_workers", bool(kwargs.get("num_workers", 0)))
+        return DataLoader(self, batch_size=batch_size, shuffle=shuffle, collate_fn=collate_windows, **kwargs)
+
+    # ----------------------------------------------------------------- batching
+
+    def locate(self, indices: np.ndarray | Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Window indices -> (clip numbers, start frames, segment rows), each (B,)."""
+        segment, start = self.index.locate(indices)
+        return self.store.segments[segment, 0], start, segment
+
+    def get_batch(self, indices: np.ndarray | Sequence[int]) -> dict[str, Any]:
+        """The batch dict for ``indices`` (B,), assembled with vectorized gathers and one canonicalization."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)  # any shape -> (B,)
+        if idx.size == 0:
+            raise IndexError("an empty batch of window indices")
+        store = self.store
+        clip, start, segment = self.locate(idx)
+        idx = np.where(idx < 0, idx + len(self), idx)
+        shard = store.clip_shard[clip]
+        row = store.clip_row[clip] + start  # (B,) first row of each window
+        length, history, future = self.history + self.future, self.history, self.future
+        size = idx.size
+        world = gather_rows(store, "world", shard, row, length)  # (B, L, 125) float32, scratch
+        qpos = gather_rows(store, "qpos", shard, row, length, _empty((size, length, 36), torch.float32))
+        anchor = qpos[:, history - 1].clone()  # (B, 36): the last history frame
+        motion = self._motion(world, anchor, out=_empty((size, length, FEATURE_DIM), torch.float32))
+        del world
+        text, text_mask = self._captions(segment, idx)
+        batch: dict[str, Any] = {
+            "history": motion[:, :history],
+            "future": motion[:, history:],
+            "qpos": qpos,
+            "anchor_qpos": anchor,
+            "text": text,
+            "text_mask": text_mask,
+        }
+        future_row = row + history
+        if store.has_audio:
+            batch["audio"] = gather_rows(
+                store, "audio", shard, future_row, future, _empty((size, future, 35), torch.float32)
+            )
+            batch["audio_mask"] = gather_rows(
+                store, "audio_mask", shard, future_row, future, _empty((size, future), torch.bool)
+            )
+        if store.has_human:
+            human = gather_rows(store, "human", shard, future_row, future)  # (B, H, 66) world frame, scratch
+            mask = gather_rows(store, "human_mask", shard, future_row, future, _empty((size, future), torch.bool))
+            canonical = self._human(human, anchor, out=_empty((size, future, human.shape[-1]), torch.float32))
+            batch["human_ref"] = canonical.mul_(mask[..., None])  # zeros where absent
+            batch["human_ref_mask"] = mask
+        batch["clip"] = [store.clip_ids[c] for c in clip.tolist()]
+        batch["start"] = torch.from_numpy(start.astype(np.int64))
+        batch["source"] = [store.source_names[s] for s in store.clip_source[clip].tolist()]
+        return batch
+
+    def _captions(self, segment: np.ndarray, idx: np.ndarray) -> tuple[list[str], Tensor]:
+        sets = self.store.segments[segment, 3]  # (B,) caption set, -1: none
+        sizes = np.array([len(self.store.caption_sets[s]) if s >= 0 else 0 for s in sets.tolist()], dtype=np.int64)
+        if self.generator is not None:
+            draw = torch.rand(len(sets), generator=self.generator, dtype=torch.float64).numpy()
+            choice = np.minimum((draw * sizes).astype(np.int64), np.maximum(sizes - 1, 0))
+        else:
+            choice = (_splitmix64(self.caption_seed, self.epoch, idx) % np.maximum(sizes, 1).astype(np.uint64)).astype(
+                np.int64
+            )
+        texts = [self.store.caption_sets[s][k] if s >= 0 and n else "" for s, k, n in zip(sets, choice, sizes)]
+        return texts, torch.from_numpy(sizes > 0)
+
+
+def feature_statistics(
+    store: DatasetStore, *, split: Split = "train", max_windows: int | None = None, batch_size: int = 512
+) -> tuple[FeatureStatsAccumulator, int]:
+    """μ/σ accumulator of the 125-D canonical features of every frame of the split's windows, and how many windows.
+
+    With more than ``max_windows`` windows, that many evenly spaced ones are used.
+    """
+    index = WindowIndex(store, split)
+    total = len(index)
+    if total == 0:
+        raise DatasetError(
+            f"{store.root}: the {split} split has no {store.window_length}-frame window; "
+            "normalization statistics need at least one (more clips, or a smaller val fraction)"
+        )
+    if max_windows is not None and total > max_windows:
+        chosen = np.unique(np.linspace(0, total - 1, max_windows).round().astype(np.int64))
+    else:
+        chosen = np.arange(total, dtype=np.int64)
+    canonicalize = motion_canonicalizer()
+    accumulator = FeatureStatsAccumulator(FEATURE_DIM)
+    history, length = store.history, store.window_length
+    for begin in range(0, chosen.size, batch_size):
+        segment, start = index.locate(chosen[begin : begin + batch_size])
+        clip = store.segments[segment, 0]
+        shard, row = store.clip_shard[clip], store.clip_row[clip] + start
+        world = gather_rows(store, "world", shard, row, length)  # (b, L, 125)
+        anchor = gather_rows(store, "qpos", shard, row + history - 1, 1)[:, 0]  # (b, 36)
+        accumulator.update(canonicalize(world, anchor))
+    return accumulator, int(chosen.size)
