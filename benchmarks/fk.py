@@ -3,7 +3,9 @@
 Concatenates g1-moves clips (30 FPS) to ``--frames`` frames, computes the 30
 body positions with ``mujoco.mj_kinematics`` frame by frame and with
 ``G1.fk`` in one batched call, checks that both agree, and reports timings
-(median over ``--repeats`` interleaved runs; shared machines are noisy).
+(median over ``--repeats`` interleaved runs; shared machines are noisy). Both
+wall-clock and process CPU time are reported: on a machine shared with other
+jobs, CPU time is the steadier measure (it leaves out time spent descheduled).
 
     python benchmarks/fk.py                  # table
     python benchmarks/fk.py --json           # machine-readable
@@ -29,7 +31,11 @@ import torch
 from omg_core.motion import BODY_NAMES, G1
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = Path(os.environ.get("OMG_SHARED", REPO_ROOT.parent / "shared")) / "data" / "g1-moves"
+DEFAULT_DATA = (
+    Path(os.environ.get("OMG_SHARED", REPO_ROOT.parent / "shared"))
+    / "data"
+    / "g1-moves"
+)
 FLOAT64_TOLERANCE_M = 1e-5
 
 
@@ -37,11 +43,15 @@ def load_motion(data_dir: Path, num_frames: int) -> np.ndarray:
     """qpos36 (num_frames, 36) at 30 FPS from the g1-moves CSVs (60 FPS, root quaternion xyzw)."""
     clips = sorted(data_dir.glob("*.csv"))
     if not clips:
-        raise SystemExit(f"no g1-moves CSVs in {data_dir} (set OMG_SHARED or pass --data)")
+        raise SystemExit(
+            f"no g1-moves CSVs in {data_dir} (set OMG_SHARED or pass --data)"
+        )
     parts, total = [], 0
     for path in clips:
         rows = np.loadtxt(path, delimiter=",", dtype=np.float64)[::2]
-        parts.append(np.concatenate([rows[:, :3], rows[:, [6, 3, 4, 5]], rows[:, 7:]], axis=1))
+        parts.append(
+            np.concatenate([rows[:, :3], rows[:, [6, 3, 4, 5]], rows[:, 7:]], axis=1)
+        )
         total += rows.shape[0]
         if total >= num_frames:
             break
@@ -70,10 +80,11 @@ def mujoco_loop(robot: G1, qpos: np.ndarray) -> Callable[[], np.ndarray]:
     return run
 
 
-def timed(fn: Callable[[], object]) -> float:
-    start = time.perf_counter()
+def timed(fn: Callable[[], object]) -> tuple[float, float]:
+    """(wall-clock seconds, process CPU seconds) of one call."""
+    start, start_cpu = time.perf_counter(), time.process_time()
     fn()
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - start_cpu
 
 
 def cpu_name() -> str:
@@ -88,13 +99,36 @@ def cpu_name() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=10_000, help="frames of real motion (default 10000)")
-    parser.add_argument("--mjcf", type=Path, default=None, help="robot MJCF (default: G1.load()'s choice)")
-    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="g1-moves folder")
-    parser.add_argument("--repeats", type=int, default=7, help="timed runs per method (default 7)")
-    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
-    parser.add_argument("--device", default="cpu", help="torch device for the batched FK (default cpu)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument(
+        "--frames",
+        type=int,
+        default=10_000,
+        help="frames of real motion (default 10000)",
+    )
+    parser.add_argument(
+        "--mjcf",
+        type=Path,
+        default=None,
+        help="robot MJCF (default: G1.load()'s choice)",
+    )
+    parser.add_argument(
+        "--data", type=Path, default=DEFAULT_DATA, help="g1-moves folder"
+    )
+    parser.add_argument(
+        "--repeats", type=int, default=7, help="timed runs per method (default 7)"
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch intra-op threads (default: torch's)",
+    )
+    parser.add_argument(
+        "--device", default="cpu", help="torch device for the batched FK (default cpu)"
+    )
+    parser.add_argument(
+        "--json", action="store_true", help="print one JSON object instead of a table"
+    )
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -120,23 +154,30 @@ def main(argv: list[str] | None = None) -> int:
         errors[name] = float(np.abs(run().double().cpu().numpy() - reference).max())
         run()  # warm-up
 
-    times: dict[str, list[float]] = {"mujoco loop": []} | {name: [] for name in variants}
+    times: dict[str, list[tuple[float, float]]] = {"mujoco loop": []} | {
+        name: [] for name in variants
+    }
     for _ in range(args.repeats):  # interleaved, so load changes hit every method alike
         times["mujoco loop"].append(timed(baseline))
         for name, (_, run) in variants.items():
             times[name].append(timed(run))
 
-    base_median = statistics.median(times["mujoco loop"])
+    base_median = statistics.median(wall for wall, _ in times["mujoco loop"])
+    base_cpu_median = statistics.median(cpu for _, cpu in times["mujoco loop"])
     rows = []
     for name, samples in times.items():
-        median = statistics.median(samples)
+        walls = [wall for wall, _ in samples]
+        cpus = [cpu for _, cpu in samples]
+        median, cpu_median = statistics.median(walls), statistics.median(cpus)
         rows.append(
             {
                 "method": name,
                 "median_ms": 1e3 * median,
-                "min_ms": 1e3 * min(samples),
+                "min_ms": 1e3 * min(walls),
                 "us_per_frame": 1e6 * median / args.frames,
                 "speedup": base_median / median,
+                "cpu_median_ms": 1e3 * cpu_median,
+                "cpu_speedup": base_cpu_median / cpu_median,
                 "max_error_m": 0.0 if name == "mujoco loop" else errors[name],
             }
         )
@@ -164,17 +205,29 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result, indent=2))
     else:
         m = result["machine"]
-        print(f"FK of {args.frames} real frames, {robot.mjcf_path.name}, {args.repeats} runs (median)")
-        print(f"{m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads), ", end="")
+        print(
+            f"FK of {args.frames} real frames, {robot.mjcf_path.name}, {args.repeats} runs (median)"
+        )
+        print(
+            f"{m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads), ",
+            end="",
+        )
         print(f"mujoco {m['mujoco']}")
-        print(f"{'method':<15}{'median ms':>11}{'min ms':>9}{'us/frame':>10}{'speedup':>9}{'max |dpos| m':>14}")
+        print(
+            f"{'method':<15}{'median ms':>11}{'min ms':>9}{'us/frame':>10}{'speedup':>9}"
+            f"{'cpu ms':>9}{'cpu speedup':>13}{'max |dpos| m':>14}"
+        )
         for row in rows:
             print(
                 f"{row['method']:<15}{row['median_ms']:>11.2f}{row['min_ms']:>9.2f}{row['us_per_frame']:>10.3f}"
-                f"{row['speedup']:>8.1f}x{row['max_error_m']:>14.2e}"
+                f"{row['speedup']:>8.1f}x{row['cpu_median_ms']:>9.2f}{row['cpu_speedup']:>12.1f}x"
+                f"{row['max_error_m']:>14.2e}"
             )
         if not ok:
-            print(f"MISMATCH: float64 FK differs from MuJoCo by {float64_error:.3e} m", file=sys.stderr)
+            print(
+                f"MISMATCH: float64 FK differs from MuJoCo by {float64_error:.3e} m",
+                file=sys.stderr,
+            )
     return 0 if ok else 1
 
 

@@ -23,6 +23,11 @@ How it is computed (and why it is fast):
   The Python loop runs over the tree's bodies (29 for the G1); each step is
   vectorized over the whole batch (chunked on CPU for very large batches).
 - Leaf bodies' frames are skipped unless orientations are requested.
+- Without autograd (the common inference case) every kernel writes into
+  preallocated memory: the outputs, or a workspace of a few frames whose slots
+  are recycled as soon as no live frame refers to them (a schedule fixed at
+  construction), so no temporaries are allocated per body. With autograd the
+  same steps run out of place, so that backward sees every intermediate.
 
 Works for any batch shape, float32/float64 and any device, and is
 differentiable with respect to ``qpos``.
@@ -62,11 +67,59 @@ class _BodyPlan:
 
     parent: int  # tree index of the parent, -1 = the floating root
     joint: int  # row in the joint-angle table, -1 = welded body
-    frame_terms: tuple[_Terms, _Terms, _Terms]  # M = F_parent · G as weighted sums of parent columns
+    frame_terms: tuple[
+        _Terms, _Terms, _Terms
+    ]  # M = F_parent · G as weighted sums of parent columns
     flip: float  # +1, or -1 when the frame's z axis is the negated hinge axis (angle sign flips)
-    offset_terms: _Terms  # x_b - x_parent (at θ = 0) as a weighted sum of parent columns
-    anchor_xy: tuple[float, float]  # hinge anchor (joint frame x, y); nonzero moves the body with θ
-    rotation_terms: tuple[_Terms, _Terms, _Terms]  # R_b = F_b · Q_bᵀ as weighted sums of F_b's columns
+    offset_terms: (
+        _Terms  # x_b - x_parent (at θ = 0) as a weighted sum of parent columns
+    )
+    anchor_xy: tuple[
+        float, float
+    ]  # hinge anchor (joint frame x, y); nonzero moves the body with θ
+    rotation_terms: tuple[
+        _Terms, _Terms, _Terms
+    ]  # R_b = F_b · Q_bᵀ as weighted sums of F_b's columns
+
+
+# A frame column's place in the workspace: (slot, column).
+_ColumnRefs = tuple[tuple[int, int], tuple[int, int], tuple[int, int]]
+
+
+@dataclass(frozen=True)
+class _Step:
+    """Workspace bookkeeping for one tree body in the no-autograd path."""
+
+    parent_refs: _ColumnRefs  # the parent's frame columns
+    own: int  # slot receiving this body's new frame columns, -1 = none computed
+    frame_refs: _ColumnRefs | None  # this body's frame columns (None = not needed)
+    write_rotation: bool  # the body's world rotation is an output
+
+
+@dataclass(frozen=True)
+class _Schedule:
+    steps: tuple[_Step, ...]
+    num_slots: int  # frames the workspace holds at once
+    scratch: int  # slot for generic M columns, -1 = none needed
+
+
+def _is_unit(terms: _Terms) -> bool:
+    """A single column taken as is."""
+    return len(terms) == 1 and terms[0][1] == 1.0
+
+
+def _combine_into(out: Tensor, cols: Sequence[Tensor], terms: _Terms) -> Tensor:
+    """out = Σ weight · cols[index], without allocating."""
+    if not terms:
+        return out.zero_()
+    (k0, w0), rest = terms[0], terms[1:]
+    if w0 == 1.0:
+        out.copy_(cols[k0])
+    else:
+        torch.mul(cols[k0], w0, out=out)
+    for k, w in rest:
+        out.add_(cols[k], alpha=w)
+    return out
 
 
 def _quat_to_matrix_np(quat: np.ndarray) -> np.ndarray:
@@ -98,7 +151,9 @@ def _terms(column: np.ndarray) -> _Terms:
 def _is_signed_permutation(mat: np.ndarray) -> bool:
     nonzero = mat != 0.0
     return bool(
-        np.all(np.isin(np.abs(mat[nonzero]), (1.0,))) and np.all(nonzero.sum(0) == 1) and np.all(nonzero.sum(1) == 1)
+        np.all(np.isin(np.abs(mat[nonzero]), (1.0,)))
+        and np.all(nonzero.sum(0) == 1)
+        and np.all(nonzero.sum(1) == 1)
     )
 
 
@@ -117,12 +172,60 @@ def _combine(cols: Sequence[Tensor], terms: _Terms) -> Tensor:
     return out
 
 
+# The root rotation's entries, column-major (column, row), as base + scale · (p[first] + sign · p[second])
+# over the quaternion products p[4 a + b] = q_a q_b (w, x, y, z = 0..3), e.g. R00 = 1 - 2 (yy + zz).
+_W, _X, _Y, _Z = range(4)
+_ROOT_FIRST = tuple(
+    4 * a + b
+    for a, b in (
+        (_Y, _Y),
+        (_X, _Y),
+        (_X, _Z),
+        (_X, _Y),
+        (_X, _X),
+        (_Y, _Z),
+        (_X, _Z),
+        (_Y, _Z),
+        (_X, _X),
+    )
+)
+_ROOT_SECOND = tuple(
+    4 * a + b
+    for a, b in (
+        (_Z, _Z),
+        (_W, _Z),
+        (_W, _Y),
+        (_W, _Z),
+        (_Z, _Z),
+        (_W, _X),
+        (_W, _Y),
+        (_W, _X),
+        (_Y, _Y),
+    )
+)
+_ROOT_SIGN = (1.0, 1.0, -1.0, -1.0, 1.0, 1.0, 1.0, -1.0, 1.0)
+_ROOT_SCALE = (-2.0, 2.0, 2.0, 2.0, -2.0, 2.0, 2.0, 2.0, -2.0)
+_ROOT_BASE = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+
+
 def _root_frame(quat: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Rotation matrix columns, 3 x (3 rows, N), of root quaternions given as rows (4, N) wxyz."""
     w, x, y, z = quat.unbind(0)
-    inv_norm = (w * w + x * x + y * y + z * z).clamp_min(1e-24).rsqrt()  # normalize, as MuJoCo does
+    inv_norm = (
+        (w * w + x * x + y * y + z * z).clamp_min(1e-24).rsqrt()
+    )  # normalize, as MuJoCo does
     w, x, y, z = w * inv_norm, x * inv_norm, y * inv_norm, z * inv_norm
-    xx, yy, zz, xy, xz, yz, wx, wy, wz = x * x, y * y, z * z, x * y, x * z, y * z, w * x, w * y, w * z
+    xx, yy, zz, xy, xz, yz, wx, wy, wz = (
+        x * x,
+        y * y,
+        z * z,
+        x * y,
+        x * z,
+        y * z,
+        w * x,
+        w * y,
+        w * z,
+    )
     return (
         torch.stack([1 - 2 * (yy + zz), 2 * (xy + wz), 2 * (xz - wy)]),
         torch.stack([2 * (xy - wz), 1 - 2 * (xx + zz), 2 * (yz + wx)]),
@@ -164,7 +267,14 @@ class ForwardKinematics:
         ``output_index`` selects the returned bodies (``-1`` = the root).
         """
         num_tree = len(tree_parent)
-        if not (len(tree_joint) == num_tree == len(body_pos) == len(body_quat) == len(joint_axis) == len(joint_pos)):
+        if not (
+            len(tree_joint)
+            == num_tree
+            == len(body_pos)
+            == len(body_quat)
+            == len(joint_axis)
+            == len(joint_pos)
+        ):
             raise ValueError("tree arrays must all have one row per tree body")
         if len(output_index) != len(body_names):
             raise ValueError("output_index needs one entry per output body name")
@@ -197,7 +307,9 @@ class ForwardKinematics:
         for i in range(num_tree):
             q_parent = np.eye(3) if parent[i] < 0 else joint_frames[parent[i]]
             rot_body = _quat_to_matrix_np(body_quat[i])
-            offset = q_parent.T @ np.asarray(body_pos[i], dtype=np.float64)  # in the parent's joint frame
+            offset = q_parent.T @ np.asarray(
+                body_pos[i], dtype=np.float64
+            )  # in the parent's joint frame
             flip = 1.0
             anchor_xy = (0.0, 0.0)
             joint = -1
@@ -228,12 +340,20 @@ class ForwardKinematics:
                 _BodyPlan(
                     parent=parent[i],
                     joint=joint,
-                    frame_terms=(_terms(frame_g[:, 0]), _terms(frame_g[:, 1]), _terms(frame_g[:, 2])),
+                    frame_terms=(
+                        _terms(frame_g[:, 0]),
+                        _terms(frame_g[:, 1]),
+                        _terms(frame_g[:, 2]),
+                    ),
                     flip=flip,
                     offset_terms=_terms(offset),
                     anchor_xy=anchor_xy,
                     # R_b = F_b Q_bᵀ: column c of R_b = Σ_j Q_b[c, j] F_b[:, j].
-                    rotation_terms=(_terms(q_body[0]), _terms(q_body[1]), _terms(q_body[2])),
+                    rotation_terms=(
+                        _terms(q_body[0]),
+                        _terms(q_body[1]),
+                        _terms(q_body[2]),
+                    ),
                 )
             )
         self._plans = tuple(plans)
@@ -249,9 +369,96 @@ class ForwardKinematics:
         self._release_after = tuple(tuple(r) for r in release)
         self._output_index = tuple(int(i) for i in output_index)
         self._output_set = frozenset(self._output_index)
-        self._output_slot = {body: slot for slot, body in enumerate(self._output_index)}  # first slot per body
+        self._output_slot = {
+            body: slot for slot, body in enumerate(self._output_index)
+        }  # first slot per body
         self._needs_negated = any(p.flip < 0 for p in plans)
         self._tree_names: tuple[str, ...] = ()
+        self._root_table_cache: dict[
+            tuple[torch.device, torch.dtype], tuple[Tensor, ...]
+        ] = {}
+        self._schedules = (
+            self._schedule(want_rotations=False),
+            self._schedule(want_rotations=True),
+        )
+
+    def _schedule(self, want_rotations: bool) -> _Schedule:
+        """Assign workspace slots to frames for the no-autograd path (a dry run of the evaluation order).
+
+        A slot holds one frame's three (3, N) columns. A frame column that equals a parent column
+        (unit-weight permutation terms) refers to the parent's slot instead of being copied, so a slot
+        is recycled only when no live frame refers to it any more. Recycling keeps the workspace a
+        few frames large, hence cache-resident.
+        """
+        num_tree = len(self._plans)
+        refcount: dict[int, int] = {
+            0: 1 << 30
+        }  # slot 0: the root frame, alive throughout
+        free: list[int] = []
+        num_slots = 1
+        # A scratch slot for generic (non-permutation) M columns, consumed within one body's step.
+        needs_scratch = any(
+            not _is_unit(t)
+            for p in self._plans
+            if p.joint >= 0
+            for t in p.frame_terms[:2]
+        )
+        scratch = num_slots if needs_scratch else -1
+        if needs_scratch:
+            refcount[scratch] = 1 << 30
+            num_slots += 1
+        root_refs: _ColumnRefs = ((0, 0), (0, 1), (0, 2))
+        refs: list[_ColumnRefs | None] = [None] * num_tree
+        steps: list[_Step] = []
+
+        def acquire(col_refs: _ColumnRefs) -> None:
+            for slot in {s for s, _ in col_refs}:
+                refcount[slot] = refcount.get(slot, 0) + 1
+
+        def release(col_refs: _ColumnRefs) -> None:
+            for slot in {s for s, _ in col_refs}:
+                refcount[slot] -= 1
+                if refcount[slot] == 0:
+                    free.append(slot)
+
+        for i, plan in enumerate(self._plans):
+            parent_refs = root_refs if plan.parent < 0 else refs[plan.parent]
+            assert parent_refs is not None
+            is_output = i in self._output_set
+            need_frame = self._has_child[i] or (want_rotations and is_output)
+            own = -1
+            frame_refs: _ColumnRefs | None = None
+            if plan.joint < 0:
+                frame_refs = parent_refs if need_frame else None
+            elif need_frame:
+                if free:
+                    own = free.pop()
+                else:
+                    own, num_slots = num_slots, num_slots + 1
+                m2 = plan.frame_terms[2]
+                col2 = parent_refs[m2[0][0]] if _is_unit(m2) else (own, 2)
+                frame_refs = ((own, 0), (own, 1), col2)
+            if frame_refs is not None:
+                acquire(frame_refs)
+            refs[i] = frame_refs
+            steps.append(
+                _Step(
+                    parent_refs=parent_refs,
+                    own=own,
+                    frame_refs=frame_refs,
+                    write_rotation=want_rotations and is_output,
+                )
+            )
+            for done in self._release_after[i]:
+                done_refs = refs[done]
+                if done_refs is not None:
+                    release(done_refs)
+                refs[done] = None
+            if frame_refs is not None and not self._has_child[i]:
+                # A leaf's frame only feeds its rotation output, written in this step.
+                release(frame_refs)
+                refs[i] = None
+        return _Schedule(steps=tuple(steps), num_slots=num_slots, scratch=scratch)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -273,7 +480,10 @@ class ForwardKinematics:
         """
         where = f"robot model {source}" if source is not None else "robot model"
         joint_slot = {name: i for i, name in enumerate(joint_names)}
-        body_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) for name in body_names]
+        body_ids = [
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+            for name in body_names
+        ]
         missing = [name for name, bid in zip(body_names, body_ids) if bid < 0]
         if missing:
             raise RobotModelError(f"{where}: missing bodies {missing}")
@@ -286,12 +496,21 @@ class ForwardKinematics:
                 bid = int(model.body_parentid[bid])
         roots = sorted(b for b in tree_set if model.body_parentid[b] == 0)
         if len(roots) != 1:
-            names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in roots]
-            raise RobotModelError(f"{where}: the bodies must hang from one floating root, found roots {names}")
+            names = [
+                mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in roots
+            ]
+            raise RobotModelError(
+                f"{where}: the bodies must hang from one floating root, found roots {names}"
+            )
         root = roots[0]
         root_name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, root)
-        if model.body_jntnum[root] != 1 or model.jnt_type[model.body_jntadr[root]] != mujoco.mjtJoint.mjJNT_FREE:
-            raise RobotModelError(f"{where}: root body {root_name!r} needs exactly one free joint")
+        if (
+            model.body_jntnum[root] != 1
+            or model.jnt_type[model.body_jntadr[root]] != mujoco.mjtJoint.mjJNT_FREE
+        ):
+            raise RobotModelError(
+                f"{where}: root body {root_name!r} needs exactly one free joint"
+            )
 
         tree = sorted(tree_set - {root})  # MuJoCo numbers parents before children
         tree_index = {b: i for i, b in enumerate(tree)}
@@ -310,9 +529,13 @@ class ForwardKinematics:
             jid = int(model.body_jntadr[bid])
             jname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, jid)
             if njnt > 1 or model.jnt_type[jid] != mujoco.mjtJoint.mjJNT_HINGE:
-                raise RobotModelError(f"{where}: body {bname!r} must have a single hinge joint (found {njnt} joint(s))")
+                raise RobotModelError(
+                    f"{where}: body {bname!r} must have a single hinge joint (found {njnt} joint(s))"
+                )
             if jname not in joint_slot:
-                raise RobotModelError(f"{where}: body {bname!r} has joint {jname!r}, not one of the expected joints")
+                raise RobotModelError(
+                    f"{where}: body {bname!r} has joint {jname!r}, not one of the expected joints"
+                )
             tree_joint.append(joint_slot[jname])
             joint_axis[i] = model.jnt_axis[jid]
             joint_pos[i] = model.jnt_pos[jid]
@@ -328,7 +551,9 @@ class ForwardKinematics:
             output_index=[-1 if b == root else tree_index[b] for b in body_ids],
             chunk_size=chunk_size,
         )
-        fk._tree_names = tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in tree)
+        fk._tree_names = tuple(
+            mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in tree
+        )
         return fk
 
     # ------------------------------------------------------------------ evaluation
@@ -359,33 +584,277 @@ class ForwardKinematics:
         if not qpos.is_floating_point():
             raise TypeError(f"qpos must be a floating-point tensor, got {qpos.dtype}")
         if qpos.shape[-1:] != (self.qpos_dim,):
-            raise ValueError(f"qpos must have shape (..., {self.qpos_dim}), got {tuple(qpos.shape)}")
+            raise ValueError(
+                f"qpos must have shape (..., {self.qpos_dim}), got {tuple(qpos.shape)}"
+            )
         batch_shape = qpos.shape[:-1]
         num_out = len(self.body_names)
         flat = qpos.reshape(-1, self.qpos_dim)  # (..., Q) -> (N, Q)
         n = flat.shape[0]
         chunk = self.chunk_size if flat.device.type == "cpu" else max(n, 1)
-        parts = [self._evaluate(flat[lo : lo + chunk], want_rotations) for lo in range(0, n, chunk)]
+        if not (torch.is_grad_enabled() and flat.requires_grad):
+            pos_bcn, rot_bccn = self._evaluate_into(
+                flat, want_rotations, min(chunk, max(n, 1))
+            )
+            pos = pos_bcn.permute(2, 0, 1).reshape(
+                batch_shape + (num_out, 3)
+            )  # (B, 3, N) -> (..., B, 3)
+            if rot_bccn is None:
+                return pos, None
+            # (B, 3 cols, 3 rows, N) -> (N, B, 3 rows, 3 cols) -> (..., B, 3, 3)
+            return pos, rot_bccn.permute(3, 0, 2, 1).reshape(
+                batch_shape + (num_out, 3, 3)
+            )
+        parts = [
+            self._evaluate(flat[lo : lo + chunk], want_rotations)
+            for lo in range(0, n, chunk)
+        ]
         if not parts:
             empty = flat.new_zeros(num_out, 3, 0)
-            parts = [(empty, flat.new_zeros(num_out, 3, 3, 0) if want_rotations else None)]
+            parts = [
+                (empty, flat.new_zeros(num_out, 3, 3, 0) if want_rotations else None)
+            ]
         # Results are component-major with the batch last; the batch-first outputs are views of them
         # (a transposing copy would cost as much as the FK itself).
-        pos = parts[0][0] if len(parts) == 1 else torch.cat([p for p, _ in parts], dim=-1)  # (B, 3, N)
-        pos = pos.permute(2, 0, 1).reshape(batch_shape + (num_out, 3))  # (B, 3, N) -> (N, B, 3) -> (..., B, 3)
+        pos = (
+            parts[0][0] if len(parts) == 1 else torch.cat([p for p, _ in parts], dim=-1)
+        )  # (B, 3, N)
+        pos = pos.permute(2, 0, 1).reshape(
+            batch_shape + (num_out, 3)
+        )  # (B, 3, N) -> (N, B, 3) -> (..., B, 3)
         if not want_rotations:
             return pos, None
         rots = [r for _, r in parts if r is not None]
-        rot = rots[0] if len(rots) == 1 else torch.cat(rots, dim=-1)  # (B, 3 cols, 3 rows, N)
+        rot = (
+            rots[0] if len(rots) == 1 else torch.cat(rots, dim=-1)
+        )  # (B, 3 cols, 3 rows, N)
         # (B, 3 cols, 3 rows, N) -> (N, B, 3 rows, 3 cols) -> (..., B, 3, 3)
         return pos, rot.permute(3, 0, 2, 1).reshape(batch_shape + (num_out, 3, 3))
 
-    def _evaluate(self, flat: Tensor, want_rotations: bool) -> tuple[Tensor, Tensor | None]:
+    def _evaluate_into(
+        self, flat: Tensor, want_rotations: bool, chunk: int
+    ) -> tuple[Tensor, Tensor | None]:
+        """Without autograd: ``(N, Q)`` -> positions ``(B, 3, N)``, rotations ``(B, 3 cols, 3 rows, N)``.
+
+        Every kernel writes into preallocated memory: the outputs, or a small workspace reused by
+        every chunk (and, within a chunk, by frames no longer needed), so the kernels run on
+        cache-resident data instead of streaming fresh allocations through memory.
+        """
+        schedule = self._schedules[want_rotations]
+        n = flat.shape[0]
+        num_out = len(self._output_index)
+        out_pos = flat.new_empty(num_out, 3, n)  # (B, 3, N)
+        out_rot = (
+            flat.new_empty(num_out, 3, 3, n) if want_rotations else None
+        )  # (B, 3 cols, 3 rows, N)
+        num_joints = len(self._joint_cols)
+        qpos_ws = flat.new_empty(self.qpos_dim, chunk)  # (Q, C): the chunk, batch last
+        frames_ws = flat.new_empty(
+            schedule.num_slots, 3, 3, chunk
+        )  # (slots, 3 cols, 3 rows, C)
+        trig_ws = flat.new_empty(2, num_joints, chunk)  # (cos/sin, J, C)
+        quat_ws = flat.new_empty(4, chunk)  # (4, C): normalized root quaternion
+        norm_ws = flat.new_empty(chunk)  # (C,)
+        products_ws = flat.new_empty(
+            4, 4, chunk
+        )  # (4, 4, C): quaternion component products
+        pairs_ws = flat.new_empty(
+            2, 9, chunk
+        )  # (2, 9 entries, C): the products each root entry combines
+        unlisted = [i for i in range(len(self._plans)) if i not in self._output_slot]
+        pos_ws = flat.new_empty(
+            len(unlisted), 3, chunk
+        )  # (tree bodies not in the output, 3, C)
+        unlisted_row = {body: row for row, body in enumerate(unlisted)}
+        joint_cols = (
+            None if self._joint_slice is not None else self._joint_cols.to(flat.device)
+        )
+        root_tables = self._root_tables(flat)
+        # NumPy's transposing copy is ~1.5x faster than torch's on CPU (measured, float32 and float64).
+        numpy_transpose = flat.device.type == "cpu" and flat.dtype in (
+            torch.float32,
+            torch.float64,
+        )
+        if numpy_transpose:
+            flat = flat.detach().resolve_neg()
+
+        for lo in range(0, n, chunk):
+            hi = min(lo + chunk, n)
+            width = hi - lo
+            qpos_t = qpos_ws[:, :width]
+            if numpy_transpose:
+                np.copyto(qpos_t.numpy(), flat[lo:hi].numpy().T)  # (N, Q) -> (Q, C)
+            else:
+                qpos_t.copy_(flat[lo:hi].transpose(0, 1))  # (N, Q) -> (Q, C)
+            cos_t, sin_t = trig_ws[0, :, :width], trig_ws[1, :, :width]
+            if joint_cols is None:
+                theta = qpos_t[self._joint_slice]  # (J, C)
+            else:
+                theta = torch.index_select(qpos_t, 0, joint_cols)
+            torch.cos(theta, out=cos_t)
+            torch.sin(theta, out=sin_t)
+            cos_rows, sin_rows = cos_t.unbind(0), sin_t.unbind(0)
+            frames = frames_ws[..., :width]
+            cols = [
+                slot.unbind(0) for slot in frames.unbind(0)
+            ]  # [slot][col] -> (3 rows, C)
+            self._root_frame_into(
+                qpos_t[3:7],
+                frames[0].view(9, width) if width == chunk else None,
+                frames[0],
+                quat_ws[:, :width],
+                norm_ws[:width],
+                products_ws[..., :width],
+                pairs_ws[..., :width],
+                root_tables,
+            )
+            root_pos = qpos_t[:3]  # (3, C)
+            chunk_pos = out_pos[..., lo:hi].unbind(0)  # B x (3, C)
+            chunk_rot = out_rot[..., lo:hi].unbind(0) if out_rot is not None else None
+            positions: list[Tensor] = []
+            scratch = cols[schedule.scratch] if schedule.scratch >= 0 else None
+            for i, (plan, step) in enumerate(zip(self._plans, schedule.steps)):
+                p_cols = [cols[s][c] for s, c in step.parent_refs]
+                p_pos = root_pos if plan.parent < 0 else positions[plan.parent]
+                slot = self._output_slot.get(i)
+                pos = (
+                    chunk_pos[slot]
+                    if slot is not None
+                    else pos_ws[unlisted_row[i], :, :width]
+                )
+                # Position at θ = 0: parent position plus the constant offset in the parent's joint frame.
+                if plan.offset_terms:
+                    k0, w0 = plan.offset_terms[0]
+                    torch.add(p_pos, p_cols[k0], alpha=w0, out=pos)
+                    for k, w in plan.offset_terms[1:]:
+                        pos.add_(p_cols[k], alpha=w)
+                else:
+                    pos.copy_(p_pos)
+                positions.append(pos)
+                anchored = plan.anchor_xy != (0.0, 0.0)
+                if plan.joint >= 0 and (step.own >= 0 or anchored):
+                    # M = F_parent · G: parent columns as they are, or weighted sums in the workspace.
+                    m_cols = []
+                    for k, terms in enumerate(plan.frame_terms[:2]):
+                        if _is_unit(terms):
+                            m_cols.append(p_cols[terms[0][0]])
+                        else:
+                            assert scratch is not None
+                            m_cols.append(_combine_into(scratch[k], p_cols, terms))
+                    m0, m1 = m_cols
+                    c, s = cos_rows[plan.joint], sin_rows[plan.joint]
+                    if anchored:
+                        # A hinge anchored off the body origin also moves the body: x += M (a - Rz(θ) a).
+                        ax, ay = plan.anchor_xy
+                        omc = 1.0 - c
+                        shift_x = omc * ax + s * (plan.flip * ay)
+                        shift_y = omc * ay - s * (plan.flip * ax)
+                        pos.addcmul_(m0, shift_x).addcmul_(m1, shift_y)
+                    if step.own >= 0:
+                        # F_b = M · Rz(±θ): mix the first two columns, keep the third.
+                        own = cols[step.own]
+                        torch.mul(m0, c, out=own[0]).addcmul_(m1, s, value=plan.flip)
+                        torch.mul(m1, c, out=own[1]).addcmul_(m0, s, value=-plan.flip)
+                        m2_terms = plan.frame_terms[2]
+                        if not _is_unit(m2_terms):
+                            _combine_into(own[2], p_cols, m2_terms)
+                if step.write_rotation:
+                    assert (
+                        chunk_rot is not None
+                        and slot is not None
+                        and step.frame_refs is not None
+                    )
+                    f_cols = [cols[s][c] for s, c in step.frame_refs]
+                    # R_b = F_b Q_bᵀ: column c of R_b = Σ_j Q_b[c, j] F_b[:, j].
+                    for rot_col, terms in zip(
+                        chunk_rot[slot].unbind(0), plan.rotation_terms
+                    ):
+                        _combine_into(rot_col, f_cols, terms)
+            for slot, i in enumerate(self._output_index):
+                if i < 0:
+                    chunk_pos[slot].copy_(root_pos)
+                    if chunk_rot is not None:
+                        chunk_rot[slot].copy_(frames[0])
+                elif self._output_slot[i] != slot:  # a body listed twice
+                    chunk_pos[slot].copy_(positions[i])
+                    if chunk_rot is not None:
+                        chunk_rot[slot].copy_(chunk_rot[self._output_slot[i]])
+        return out_pos, out_rot
+
+    def _root_tables(
+        self, like: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """Constant index/weight tensors of the root rotation on ``like``'s device and dtype (cached)."""
+        key = (like.device, like.dtype)
+        tables = self._root_table_cache.get(key)
+        if tables is None:
+            first = torch.tensor(_ROOT_FIRST, dtype=torch.long, device=like.device)
+            second = torch.tensor(_ROOT_SECOND, dtype=torch.long, device=like.device)
+            sign = torch.tensor(
+                _ROOT_SIGN, dtype=like.dtype, device=like.device
+            ).unsqueeze(1)  # (9, 1)
+            scale = torch.tensor(
+                _ROOT_SCALE, dtype=like.dtype, device=like.device
+            ).unsqueeze(1)  # (9, 1)
+            base = torch.tensor(
+                _ROOT_BASE, dtype=like.dtype, device=like.device
+            ).unsqueeze(1)  # (9, 1)
+            tables = (first, second, sign, scale, base)
+            self._root_table_cache[key] = tables
+        return tables
+
+    @staticmethod
+    def _root_frame_into(
+        quat: Tensor,
+        out_flat: Tensor | None,
+        out: Tensor,
+        quat_ws: Tensor,
+        norm_ws: Tensor,
+        products_ws: Tensor,
+        pairs_ws: Tensor,
+        tables: tuple[Tensor, Tensor, Tensor, Tensor, Tensor],
+    ) -> None:
+        """Root rotation of wxyz quaternion rows ``(4, C)`` into ``out`` ``(3 cols, 3 rows, C)``.
+
+        Same formula (and rounding) as :func:`_root_frame`: normalize, then ``1 - 2 (yy + zz)``
+        and friends, with all nine entries in three kernels over gathered component products.
+        """
+        first, second, sign, scale, base = tables
+        torch.mul(quat[0], quat[0], out=norm_ws)
+        for k in range(1, 4):
+            norm_ws.addcmul_(quat[k], quat[k])
+        norm_ws.clamp_min_(1e-24).rsqrt_()  # normalize, as MuJoCo does
+        torch.mul(quat, norm_ws, out=quat_ws)
+        torch.mul(
+            quat_ws.unsqueeze(1), quat_ws.unsqueeze(0), out=products_ws
+        )  # (4, 4, C)
+        products = (
+            products_ws.view(16, -1)
+            if products_ws.is_contiguous()
+            else products_ws.reshape(16, -1)
+        )
+        torch.index_select(products, 0, first, out=pairs_ws[0])  # (9, C)
+        torch.index_select(products, 0, second, out=pairs_ws[1])  # (9, C)
+        pairs_ws[0].addcmul_(pairs_ws[1], sign)  # a ± b, exact
+        if out_flat is not None:
+            torch.addcmul(
+                base, pairs_ws[0], scale, out=out_flat
+            )  # base + scale · (a ± b), as 1 - 2 (a + b)
+        else:
+            out.copy_(
+                (base + pairs_ws[0] * scale).view(3, 3, -1)
+            )  # (9, C) -> (3 cols, 3 rows, C)
+
+    def _evaluate(
+        self, flat: Tensor, want_rotations: bool
+    ) -> tuple[Tensor, Tensor | None]:
         """One chunk ``(N, Q)`` -> positions ``(B, 3, N)``, rotations ``(B, 3 cols, 3 rows, N)``.
 
         Internally frames are 3 column tensors of shape (3 rows, N) and positions (3, N).
         """
-        qpos_t = flat.transpose(0, 1).contiguous()  # (N, Q) -> (Q, N): batch last, rows contiguous
+        qpos_t = flat.transpose(
+            0, 1
+        ).contiguous()  # (N, Q) -> (Q, N): batch last, rows contiguous
         if self._joint_slice is not None:
             theta = qpos_t[self._joint_slice]  # (J, N)
         else:
@@ -398,11 +867,17 @@ class ForwardKinematics:
         root_pos = qpos_t[:3]  # (3, N)
 
         frames: list[tuple[Tensor, ...] | None] = []
-        kept: dict[int, tuple[Tensor, ...]] = {}  # frames of outputs, when rotations are wanted
+        kept: dict[
+            int, tuple[Tensor, ...]
+        ] = {}  # frames of outputs, when rotations are wanted
         positions: list[Tensor] = []
         # Without autograd, positions are computed in place into the output buffer (no final stack).
         direct = not (torch.is_grad_enabled() and flat.requires_grad)
-        out_buffer = flat.new_empty(len(self._output_index), 3, flat.shape[0]) if direct else None  # (B, 3, N)
+        out_buffer = (
+            flat.new_empty(len(self._output_index), 3, flat.shape[0])
+            if direct
+            else None
+        )  # (B, 3, N)
         for i, plan in enumerate(self._plans):
             for done in self._release_after[i - 1] if i else ():
                 frames[done] = None
@@ -422,14 +897,20 @@ class ForwardKinematics:
                     pos.add_(p_cols[k], alpha=w)
             elif plan.offset_terms:
                 (k0, w0), rest = plan.offset_terms[0], plan.offset_terms[1:]
-                pos = torch.add(p_pos, p_cols[k0], alpha=w0)  # fresh tensor: the rest accumulates in place
+                pos = torch.add(
+                    p_pos, p_cols[k0], alpha=w0
+                )  # fresh tensor: the rest accumulates in place
                 for k, w in rest:
                     pos.add_(p_cols[k], alpha=w)
             else:
                 pos = p_pos
-            need_frame = self._has_child[i] or (want_rotations and i in self._output_set)
+            need_frame = self._has_child[i] or (
+                want_rotations and i in self._output_set
+            )
             if plan.joint < 0:
-                frames.append(p_cols if need_frame else None)  # welded: same joint frame as the parent
+                frames.append(
+                    p_cols if need_frame else None
+                )  # welded: same joint frame as the parent
                 if want_rotations and i in self._output_set:
                     kept[i] = p_cols
                 positions.append(pos)
@@ -470,13 +951,21 @@ class ForwardKinematics:
                     out_buffer[slot].copy_(positions[i])
             out_pos = out_buffer
         else:
-            out_pos = torch.stack([root_pos if i < 0 else positions[i] for i in self._output_index])  # (B, 3, N)
+            out_pos = torch.stack(
+                [root_pos if i < 0 else positions[i] for i in self._output_index]
+            )  # (B, 3, N)
         if not want_rotations:
             return out_pos, None
         out_rot = []
         for i in self._output_index:
-            cols = root_cols if i < 0 else tuple(_combine(kept[i], t) for t in self._plans[i].rotation_terms)
-            out_rot.append(torch.stack(cols))  # 3 cols x (3 rows, N) -> (3 cols, 3 rows, N)
+            cols = (
+                root_cols
+                if i < 0
+                else tuple(_combine(kept[i], t) for t in self._plans[i].rotation_terms)
+            )
+            out_rot.append(
+                torch.stack(cols)
+            )  # 3 cols x (3 rows, N) -> (3 cols, 3 rows, N)
         return out_pos, torch.stack(out_rot)  # (B, 3 cols, 3 rows, N)
 
     # ------------------------------------------------------------------ introspection
