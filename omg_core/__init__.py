@@ -19,6 +19,7 @@ _LAZY = {
     "MotionDiT": "omg_core.model.dit",
     "save_pretrained": "omg_core.model.pretrained",
     "load_pretrained": "omg_core.model.pretrained",
+    "OMG": "omg_core.runtime.pipeline",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -1,0 +1,44 @@
+"""Evaluation: the paper's metrics, the text-motion evaluator, and the ``omg eval`` runner.
+
+::
+
+    from omg_core.eval import metrics                       # g_mpjpe, mpjpe, ee_error, e_vel, e_acc, jerk, ...
+    from omg_core.eval import EvalConfig, run_eval
+    result = run_eval(EvalConfig(task="text", num_samples=64), "data/g1", model="runs/demo", evaluator="eval/t2m")
+
+Submodules load lazily, so ``omg_core.eval.metrics`` (which ``omg_core.sim``
+uses) stays light: importing it pulls in neither transformers nor the simulator.
+See ``docs/evaluation.md``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_LAZY = {
+    "EvalConfig": "omg_core.eval.runner",
+    "EvalResult": "omg_core.eval.runner",
+    "run_eval": "omg_core.eval.runner",
+    "TextMotionEvaluator": "omg_core.eval.evaluator",
+    "EvaluatorConfig": "omg_core.eval.evaluator",
+    "train_evaluator": "omg_core.eval.evaluator",
+    "TASK_COLUMNS": "omg_core.eval.report",
+}
+_SUBMODULES = ("metrics", "text_metrics", "audio_metrics", "evaluator", "runner", "report")
+
+__all__ = ["TASK_COLUMNS", "EvalConfig", "EvalResult", "EvaluatorConfig", "TextMotionEvaluator", "run_eval", "train_evaluator"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        return importlib.import_module(f"omg_core.eval.{name}")
+    raise AttributeError(f"module 'omg_core.eval' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(__all__) | set(_SUBMODULES))

@@ -1,0 +1,702 @@
+"""Guided DDIM sampling over an :class:`~omg_core.model.denoiser.OMGDenoiser`, with switchable accelerations.
+
+The paper's real-time deployment (app. "Real-Time Deployment", "Runtime
+Acceleration Analysis") stacks several independent tricks; each one is a
+field of :class:`AccelerationConfig` and each can be switched off:
+
+``batched_cfg``
+    All classifier-free-guidance branches of a step run as one forward pass on
+    a batch repeated per branch ("CFG parallelism"), instead of one pass per branch.
+``cache_context``
+    Everything that does not depend on ``x_t`` or ``t`` — the modality encoders,
+    the history tokens, the per-layer cross-attention keys/values, the summed
+    frame modulations and the RoPE tables — is computed once per chunk on the
+    branch-expanded conditions (:meth:`GuidedSampler.prepare`), not once per step.
+``precision="bf16"``
+    The per-step backbone runs from a bfloat16 copy of its weights (conditions
+    are still encoded in fp32 and cast once; the DDIM arithmetic stays fp32).
+    Not bit-equal to fp32: the deviation is reported, not asserted away.
+``dit_cache``
+    A timestep cache in the spirit of TeaCache (Liu et al., 2025) / FORA: the
+    transformer blocks are skipped at a step when the accumulated relative L1
+    change of the blocks' modulated input since the last computed step is below
+    a threshold, and the residual the blocks added last time is reused.
+``compile``
+    ``torch.compile`` of the block stack as one graph; with the inductor
+    backend the weights are frozen into it (``freezing``: constant-folded,
+    oneDNN-prepacked), which is where the CPU gain comes from. Off by
+    default: a cold compile of the B preset takes about a minute (see
+    ``docs/runtime.md`` for the measured gain).
+
+The ONNX Runtime path (:mod:`omg_core.runtime.export`) plugs in as the
+per-step backend of the same sampler (``GuidedSampler(model, onnx=...)``).
+
+The reference for every equality check is the plain library path: one
+:meth:`Guidance.predict` per step with ``batched=False`` over ``model.forward``
+(which re-encodes every condition at every step), i.e.
+``AccelerationConfig.naive()``.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor
+
+from omg_core.diffusion.guidance import HISTORY_KEY, Guidance, GuidancePlan
+from omg_core.diffusion.scheduler import DDIMScheduler
+from omg_core.errors import ConfigError
+from omg_core.model.conditioning import (
+    Condition,
+    FrameModulation,
+    ModelInputError,
+    drop,
+)
+from omg_core.model.denoiser import OMGDenoiser
+from omg_core.model.dit import MotionDiT
+from omg_core.model.layers import sinusoidal_timestep_embedding
+
+if TYPE_CHECKING:
+    from omg_core.runtime.export import OnnxDenoiser
+
+__all__ = [
+    "AccelerationConfig",
+    "DiTCacheConfig",
+    "DiTCacheState",
+    "GuidedSampler",
+    "PreparedContext",
+    "SampleResult",
+    "SamplingStats",
+    "combine_modulations",
+    "denoise_prepared",
+    "expand_branches",
+    "run_blocks",
+]
+
+Precision = Literal["fp32", "bf16"]
+
+
+class DiTCacheConfig(BaseModel):
+    """When the DiT timestep cache may skip the transformer blocks of a step.
+
+    At every step the blocks' modulated input ``u`` (the projected ``[x_t, emb(t)]``
+    after the first block's FiLM) is compared with the previous step's:
+    ``δ = mean|u − u_prev| / mean|u_prev|``. The δ are summed since the last
+    computed step; while the sum stays below ``threshold`` the blocks are
+    skipped and ``u + r`` is used, where ``r`` is the residual the blocks added
+    at the last computed step. Reaching the threshold computes the blocks and
+    resets the sum.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    threshold: float = Field(
+        1.0,
+        ge=0.0, description="Accumulated relative L1 change of the modulated input that forces a recompute."
+    )
+    warmup_steps: int = Field(2, ge=1, description="The first steps are always computed (the signal moves most there).")
+    final_steps: int = Field(1, ge=0, description="The last steps are always computed (they set the output's detail).")
+
+
+class AccelerationConfig(BaseModel):
+    """Which accelerations the sampler uses (defaults: the fastest exact-or-near-exact setting for CPU eager)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    batched_cfg: bool = Field(True, description="All CFG branches of a step in one batched forward pass.")
+    cache_context: bool = Field(
+        True, description="Encode conditions, K/V, modulations and RoPE once per chunk instead of once per step."
+    )
+    precision: Precision = Field("fp32", description="'bf16': the per-step backbone runs from bfloat16 weights.")
+    dit_cache: DiTCacheConfig | None = Field(
+        None, description="Skip the DiT blocks on steps whose input barely changed (None: always compute)."
+    )
+    compile: bool = Field(False, description="torch.compile the DiT block stack (weights frozen with inductor).")
+    compile_backend: str = Field("inductor", min_length=1, description="torch.compile backend ('inductor', 'eager').")
+
+    @classmethod
+    def naive(cls) -> AccelerationConfig:
+        """The reference path: one full forward (re-encoding everything) per branch and step, fp32, eager."""
+        return cls(batched_cfg=False, cache_context=False)
+
+    @classmethod
+    def fastest(cls, *, dit_cache_threshold: float | None = None) -> AccelerationConfig:
+        """Batched CFG + context caching + bf16 + DiT cache (the best CPU row of ``omg bench``)."""
+        dit_cache = DiTCacheConfig() if dit_cache_threshold is None else DiTCacheConfig(threshold=dit_cache_threshold)
+        return cls(precision="bf16", dit_cache=dit_cache)
+
+    def describe(self) -> str:
+        """A short human-readable summary, e.g. ``batched-cfg+context-cache+bf16``."""
+        parts = []
+        if self.batched_cfg:
+            parts.append("batched-cfg")
+        if self.cache_context:
+            parts.append("context-cache")
+        if self.precision != "fp32":
+            parts.append(self.precision)
+        if self.dit_cache is not None:
+            parts.append(f"dit-cache({self.dit_cache.threshold:g})")
+        if self.compile:
+            parts.append(f"compile({self.compile_backend})")
+        return "+".join(parts) or "naive"
+
+
+# --------------------------------------------------------------------------- prepared context
+
+
+@dataclass
+class PreparedContext:
+    """Everything the denoising steps of one chunk share; built once by :meth:`GuidedSampler.prepare`.
+
+    keys / values: per layer [B,heads,N,head_dim] cross-attention keys and values.
+    bias:          [B,1,1,N] additive cross-attention bias (-inf on masked tokens).
+    film:          [B,layers,H,2D] summed FiLM params of the frame modalities, or None.
+    adaln:         [B,layers,H,6D] summed AdaLN params, or None.
+    rope_cos/sin:  [H,head_dim] rotary tables of the H future frames.
+    last_history_frame: [B,1,F] the anchor frame (used by ``x0_residual="last_history"``).
+    """
+
+    keys: tuple[Tensor, ...]
+    values: tuple[Tensor, ...]
+    bias: Tensor
+    film: Tensor | None
+    adaln: Tensor | None
+    rope_cos: Tensor
+    rope_sin: Tensor
+    last_history_frame: Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.bias.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.rope_cos.shape[0])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.keys[0].dtype
+
+    def to(self, dtype: torch.dtype) -> PreparedContext:
+        """A copy with every floating tensor cast to ``dtype`` (no copy when it already has it)."""
+
+        def cast(tensor: Tensor | None) -> Tensor | None:
+            return None if tensor is None else tensor.to(dtype)
+
+        return PreparedContext(
+            keys=tuple(key.to(dtype) for key in self.keys),
+            values=tuple(value.to(dtype) for value in self.values),
+            bias=self.bias.to(dtype),
+            film=cast(self.film),
+            adaln=cast(self.adaln),
+            rope_cos=self.rope_cos.to(dtype),
+            rope_sin=self.rope_sin.to(dtype),
+            last_history_frame=self.last_history_frame.to(dtype),
+        )
+
+
+def combine_modulations(
+    modulations: Sequence[FrameModulation], batch: int, frames: int, num_layers: int, hidden_dim: int
+) -> tuple[Tensor | None, Tensor | None]:
+    """Masked sum per kind: film [B,layers,H,2D] and adaln [B,layers,H,6D] (None where no modality has that kind).
+
+    The same rule as the backbone applies at every step (masked frames become exact
+    zeros, params of several modalities add up), done once per chunk here.
+    """
+    summed: dict[str, Tensor] = {}
+    for index, modulation in enumerate(modulations):
+        if not isinstance(modulation, FrameModulation):
+            raise ModelInputError(f"modulations[{index}]: expected FrameModulation, got {type(modulation).__name__}")
+        expected = (batch, num_layers, frames, modulation.num_chunks * hidden_dim)
+        if tuple(modulation.params.shape) != expected:
+            raise ModelInputError(
+                f"modulations[{index}].params ({modulation.kind}): expected "
+                f"[{','.join(map(str, expected))}] = [B,layers,H,{modulation.num_chunks}*D], "
+                f"got {list(modulation.params.shape)}"
+            )
+        frame_mask = modulation.mask.to(modulation.params.device)[:, None, :, None]  # [B,H] -> [B,1,H,1]
+        params = torch.where(frame_mask, modulation.params, 0.0)
+        previous = summed.get(modulation.kind)
+        summed[modulation.kind] = params if previous is None else previous + params
+    return summed.get("film"), summed.get("adaln")
+
+
+def expand_branches(
+    conditions: Mapping[str, Condition], branches: Sequence[frozenset[str]], batch: int
+) -> dict[str, Condition]:
+    """The conditions of several CFG branches stacked along the batch: [B,...] -> [len(branches)*B,...].
+
+    Branch ``i`` occupies rows ``i*B .. (i+1)*B-1``; in it every modality it does not
+    keep goes through the null path (:func:`drop`); the history is always kept.
+    """
+    copies = len(branches)
+    stacked: dict[str, Condition] = {}
+    for name, condition in conditions.items():
+        if copies == 1:
+            repeated = condition
+        else:
+            repeated = Condition(
+                value=_repeat(condition.value, copies),
+                mask=_repeat(condition.mask, copies),
+                extra=None if condition.extra is None else {k: _repeat(v, copies) for k, v in condition.extra.items()},
+            )
+        kept_by_branch = [name == HISTORY_KEY or name in keep for keep in branches]
+        if not all(kept_by_branch):
+            keep = torch.tensor(kept_by_branch, dtype=torch.bool).repeat_interleave(batch)  # [copies] -> [copies*B]
+            repeated = drop(repeated, keep)
+        stacked[name] = repeated
+    return stacked
+
+
+def _repeat(tensor: Tensor, copies: int) -> Tensor:
+    return torch.cat([tensor] * copies, dim=0)  # [B,...] -> [copies*B,...]
+
+
+# --------------------------------------------------------------------------- the DiT cache
+
+
+class DiTCacheState:
+    """Per-chunk state of the DiT timestep cache for one backend call group (see :class:`DiTCacheConfig`)."""
+
+    def __init__(self, config: DiTCacheConfig, num_steps: int) -> None:
+        self.config = config
+        self.num_steps = num_steps
+        self.step = 0
+        self.accumulated = 0.0
+        self.previous_signal: Tensor | None = None
+        self.residual: Tensor | None = None
+        self.computed_steps = 0
+        self.skipped_steps = 0
+
+    def should_compute(self, signal: Tensor) -> bool:
+        """Decide for the current step from the blocks' modulated input ``signal`` [B,H,D]."""
+        signal = signal.detach()
+        forced = (
+            self.residual is None
+            or self.step < self.config.warmup_steps
+            or self.step >= self.num_steps - self.config.final_steps
+        )
+        if self.previous_signal is not None:
+            previous = self.previous_signal.float()
+            change = (signal.float() - previous).abs().mean() / previous.abs().mean().clamp_min(1e-12)
+            self.accumulated += float(change)
+        self.previous_signal = signal
+        compute = forced or self.accumulated >= self.config.threshold
+        if compute:
+            self.accumulated = 0.0
+        return compute
+
+    def store(self, block_input: Tensor, block_output: Tensor) -> None:
+        """Remember what the blocks added at a computed step."""
+        self.residual = (block_output - block_input).detach()
+        self.computed_steps += 1
+
+    def reuse(self, block_input: Tensor) -> Tensor:
+        """The blocks' output at a skipped step: the input plus the last computed residual."""
+        assert self.residual is not None  # should_compute() forces a compute until one exists
+        self.skipped_steps += 1
+        return block_input + self.residual
+
+    def advance(self) -> None:
+        self.step += 1
+
+
+# (h, rope_cos, rope_sin, keys, values, bias, film, adaln) -> h after every block
+BlocksFn = Callable[..., Tensor]
+
+
+def run_blocks(
+    backbone: MotionDiT,
+    h: Tensor,
+    rope_cos: Tensor,
+    rope_sin: Tensor,
+    keys: tuple[Tensor, ...],
+    values: tuple[Tensor, ...],
+    bias: Tensor,
+    film: Tensor | None,
+    adaln: Tensor | None,
+) -> Tensor:
+    """The backbone's block stack on h [B,H,D] (the part the DiT cache skips and ``compile`` compiles)."""
+    for layer, block in enumerate(backbone.blocks):
+        h = block(
+            h,
+            rope_cos,
+            rope_sin,
+            keys[layer],
+            values[layer],
+            bias,
+            None if film is None else film[:, layer],
+            None if adaln is None else adaln[:, layer],
+        )
+    return h
+
+
+def denoise_prepared(
+    backbone: MotionDiT,
+    x_t: Tensor,
+    t: Tensor,
+    prepared: PreparedContext,
+    *,
+    blocks: BlocksFn | None = None,
+    cache: DiTCacheState | None = None,
+) -> Tensor:
+    """One denoiser evaluation from a :class:`PreparedContext`: x_t [B,H,F], t [B] -> x0_hat [B,H,F].
+
+    Computes exactly what :meth:`MotionDiT.denoise` computes (the same operations in
+    the same order, so the result is bit-identical in fp32) but takes the
+    per-chunk parts precomputed. ``blocks`` replaces :func:`run_blocks` (bound to
+    the backbone) by a callable with the same signature (a compiled one); ``cache`` enables the DiT
+    timestep cache. This function is also what the ONNX export traces.
+    """
+    cfg = backbone.config
+    batch, frames, _ = x_t.shape
+    if t.dim() == 0:
+        t = t.expand(batch)  # [] -> [B]
+    # Embed t in at least fp32 (as the backbone does): in bf16 neighbouring timesteps collide.
+    t_dtype = torch.float64 if x_t.dtype == torch.float64 else torch.float32
+    t_embed = sinusoidal_timestep_embedding(t.to(x_t.device, t_dtype), cfg.timestep_embed_dim).to(x_t.dtype)  # [B,E]
+    t_embed = t_embed[:, None, :].expand(batch, frames, cfg.timestep_embed_dim)  # [B,E] -> [B,H,E]
+    h = backbone.input_proj(torch.cat((x_t, t_embed), dim=-1))  # [B,H,F+E] -> [B,H,D]
+
+    film, adaln = prepared.film, prepared.adaln
+    compute_blocks = True
+    if cache is not None:
+        if film is not None:
+            scale, shift = film[:, 0].chunk(2, dim=-1)
+            signal = h * (1 + scale) + shift  # what the first block's attention sees, before its norm
+        else:
+            signal = h
+        compute_blocks = cache.should_compute(signal)
+    if compute_blocks:
+        block_input = h
+        args = (h, prepared.rope_cos, prepared.rope_sin, prepared.keys, prepared.values, prepared.bias, film, adaln)
+        h = run_blocks(backbone, *args) if blocks is None else blocks(*args)
+        if cache is not None:
+            cache.store(block_input, h)
+    else:
+        assert cache is not None
+        h = cache.reuse(h)
+    x0_hat = backbone.output_proj(backbone.final_norm(h))  # [B,H,F]
+    if cfg.x0_residual == "last_history":
+        x0_hat = x0_hat + prepared.last_history_frame.to(x0_hat.dtype)  # [B,1,F] broadcast over H
+    return x0_hat
+
+
+# --------------------------------------------------------------------------- the sampler
+
+
+@dataclass
+class SamplingStats:
+    """What one sampling call did and how long it took.
+
+    nfe:           branch predictions whose transformer blocks actually ran.
+    nfe_nominal:   steps x branches (what the sampler would run without the DiT cache).
+    backend_calls: denoiser forward calls that ran the blocks (after CFG batching).
+    skipped_calls: denoiser calls answered from the DiT cache.
+    branches:      CFG branches per step.
+    encode_s:      condition encoding / preparation time.
+    denoiser_s:    time inside the denoiser calls.
+    sampling_s:    the whole call (encode + every step + DDIM updates).
+    """
+
+    steps: int
+    branches: int
+    nfe: int = 0
+    nfe_nominal: int = 0
+    backend_calls: int = 0
+    skipped_calls: int = 0
+    encode_s: float = 0.0
+    denoiser_s: float = 0.0
+    sampling_s: float = 0.0
+    acceleration: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "steps": self.steps,
+            "branches": self.branches,
+            "nfe": self.nfe,
+            "nfe_nominal": self.nfe_nominal,
+            "backend_calls": self.backend_calls,
+            "skipped_calls": self.skipped_calls,
+            "encode_ms": 1e3 * self.encode_s,
+            "denoiser_ms": 1e3 * self.denoiser_s,
+            "sampling_ms": 1e3 * self.sampling_s,
+            "acceleration": self.acceleration,
+        }
+
+
+@dataclass
+class SampleResult:
+    """x0 [B,H,F] (normalized features, fp32) and the stats of the call that produced it."""
+
+    x0: Tensor
+    stats: SamplingStats
+    guidance_plan: GuidancePlan | None = field(default=None, repr=False)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class GuidedSampler:
+    """DDIM (eta = 0) with classifier-free guidance over ``model``, accelerated as ``acceleration`` says.
+
+    Args:
+        model: the denoiser (in eval mode; its parameters must not change while the
+            sampler is in use, because the bf16 copy and compiled blocks are built once).
+        acceleration: the switches (default: :class:`AccelerationConfig`()).
+        onnx: an :class:`~omg_core.runtime.export.OnnxDenoiser` (or the path of an
+            exported ``.onnx``) to run the per-step denoiser in ONNX Runtime; needs
+            ``cache_context`` and fp32, and cannot be combined with the DiT cache or compile.
+    """
+
+    def __init__(
+        self,
+        model: OMGDenoiser,
+        acceleration: AccelerationConfig | None = None,
+        *,
+        onnx: OnnxDenoiser | str | Any | None = None,
+    ) -> None:
+        if not isinstance(model, OMGDenoiser):
+            raise ConfigError(f"GuidedSampler needs an OMGDenoiser, got {type(model).__name__}")
+        self.model = model
+        self.acceleration = acceleration if acceleration is not None else AccelerationConfig()
+        acc = self.acceleration
+        if acc.dit_cache is not None and not acc.cache_context:
+            raise ConfigError("dit_cache needs cache_context=True (the cache works on the per-chunk prepared context)")
+        self.onnx: OnnxDenoiser | None = None
+        if onnx is not None:
+            from omg_core.runtime.export import OnnxDenoiser
+
+            self.onnx = onnx if isinstance(onnx, OnnxDenoiser) else OnnxDenoiser(onnx)
+            problems = [
+                name
+                for name, bad in (
+                    ("cache_context=False", not acc.cache_context),
+                    ("precision='bf16'", acc.precision != "fp32"),
+                    ("dit_cache", acc.dit_cache is not None),
+                    ("compile", acc.compile),
+                )
+                if bad
+            ]
+            if problems:
+                raise ConfigError(
+                    f"the ONNX Runtime backend runs the exported fp32 denoiser on a prepared context; "
+                    f"it cannot be combined with {', '.join(problems)}"
+                )
+            self.onnx.check_compatible(model)
+        self._step_backbone: MotionDiT | None = None
+        self._step_blocks: BlocksFn | None = None
+
+    # ------------------------------------------------------------------ backends
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.backbone.parameters()).device
+
+    @property
+    def step_dtype(self) -> torch.dtype:
+        """The dtype the per-step backbone computes in."""
+        if self.acceleration.precision == "bf16":
+            return torch.bfloat16
+        return next(self.model.backbone.parameters()).dtype
+
+    def step_backbone(self) -> MotionDiT:
+        """The backbone the steps run: the model's own, or a bf16 copy of it (made on first use)."""
+        if self._step_backbone is None:
+            backbone = self.model.backbone
+            if self.acceleration.precision == "bf16":
+                backbone = copy.deepcopy(backbone).to(torch.bfloat16).eval()
+                backbone.requires_grad_(False)
+            self._step_backbone = backbone
+        return self._step_backbone
+
+    def step_blocks(self) -> BlocksFn | None:
+        """The compiled block stack (built on first use), or None for the eager one."""
+        if not self.acceleration.compile:
+            return None
+        if self._step_blocks is None:
+            backend = self.acceleration.compile_backend
+            # Freezing folds the (fixed) weights into the graph so inductor can prepack them for oneDNN.
+            options = {"freezing": True} if backend == "inductor" else None
+            self._step_blocks = torch.compile(
+                functools.partial(run_blocks, self.step_backbone()), backend=backend, dynamic=False, options=options
+            )
+        return self._step_blocks
+
+    # ------------------------------------------------------------------ preparation
+
+    @torch.inference_mode()
+    def prepare(self, conditions: Mapping[str, Condition]) -> PreparedContext:
+        """Encode ``conditions`` (history + modalities, any batch) into a :class:`PreparedContext`.
+
+        Runs the modality encoders and the backbone's context encoder in the model's
+        own precision, then casts to the step dtype.
+        """
+        model = self.model
+        cfg = model.config
+        encoded = model.encode_conditions(conditions)
+        cache = encoded.cache
+        batch = cache.batch_size
+        film, adaln = combine_modulations(encoded.modulations, batch, cfg.horizon, cfg.num_layers, cfg.hidden_dim)
+        param = next(model.backbone.parameters())
+        rope_cos, rope_sin = model.backbone.rope.cos_sin(cfg.horizon, device=param.device, dtype=param.dtype)
+        prepared = PreparedContext(
+            keys=tuple(key for key, _ in cache.kv),
+            values=tuple(value for _, value in cache.kv),
+            bias=cache.bias,
+            film=film,
+            adaln=adaln,
+            rope_cos=rope_cos,
+            rope_sin=rope_sin,
+            last_history_frame=cache.last_history_frame,
+        )
+        step_dtype = self.step_dtype
+        return prepared if step_dtype == prepared.dtype else prepared.to(step_dtype)
+
+    def _denoise(self, x_t: Tensor, t: Tensor, prepared: PreparedContext, cache: DiTCacheState | None) -> Tensor:
+        """x0_hat [B,H,F] in fp32 from the step backend."""
+        if self.onnx is not None:
+            return self.onnx.denoise(x_t, t, prepared)
+        out = denoise_prepared(
+            self.step_backbone(), x_t.to(prepared.dtype), t, prepared, blocks=self.step_blocks(), cache=cache
+        )
+        return out.to(x_t.dtype)
+
+    # ------------------------------------------------------------------ sampling
+
+    @torch.inference_mode()
+    def sample(
+        self,
+        conditions: Mapping[str, Condition],
+        *,
+        guidance: Guidance | None = None,
+        num_inference_steps: int = 50,
+        generator: torch.Generator | None = None,
+        x_T: Tensor | None = None,
+        scheduler: DDIMScheduler | None = None,
+    ) -> SampleResult:
+        """Sample normalized x0 [B,H,F] for ``conditions`` (which must include ``history`` [B,L,F]).
+
+        guidance: how the modalities are combined (default: no CFG).
+        generator: draws the starting noise on the CPU (so a seed gives the same
+            sample on any device); ``x_T`` [B,H,F] gives it explicitly instead.
+        """
+        if HISTORY_KEY not in conditions:
+            raise ModelInputError(f"conditions: missing {HISTORY_KEY!r} (the motion history [B,L,F])")
+        device = self.device
+        start = time.perf_counter()
+        acc = self.acceleration
+        cfg = self.model.config
+        guidance = guidance if guidance is not None else Guidance.none()
+        conditions = {name: condition.to(device) for name, condition in conditions.items()}
+        batch = conditions[HISTORY_KEY].batch_size
+        shape = (batch, cfg.horizon, cfg.feature_dim)
+        if x_T is None:
+            x_t = torch.randn(shape, generator=generator, dtype=torch.float32).to(device)
+        else:
+            if tuple(x_T.shape) != shape:
+                raise ModelInputError(f"x_T: expected {list(shape)} = [B,H,F], got {list(x_T.shape)}")
+            x_t = x_T.to(device=device, dtype=torch.float32)
+        scheduler = scheduler if scheduler is not None else DDIMScheduler()
+        scheduler.set_timesteps(num_inference_steps)
+        plan = guidance.plan(list(conditions))
+        stats = SamplingStats(steps=num_inference_steps, branches=plan.nfe, acceleration=self.describe())
+        stats.nfe_nominal = num_inference_steps * plan.nfe
+
+        if acc.cache_context:
+            step_fn = self._cached_steps(conditions, plan, batch, num_inference_steps, stats)
+        else:
+            step_fn = self._uncached_steps(conditions, guidance, batch, stats)
+
+        x0_pred = x_t
+        for timestep in scheduler.timesteps.tolist():
+            t_batch = torch.full((batch,), timestep, dtype=torch.long, device=device)
+            x0_pred = step_fn(x_t, t_batch)
+            x_t = scheduler.step(x0_pred.float(), timestep, x_t)
+        _sync(device)
+        stats.sampling_s = time.perf_counter() - start
+        return SampleResult(x0=x0_pred.float(), stats=stats, guidance_plan=plan)
+
+    def describe(self) -> str:
+        text = self.acceleration.describe()
+        return f"{text}+onnxruntime" if self.onnx is not None else text
+
+    def _timed(self, stats: SamplingStats, function: Callable[[], Tensor]) -> Tensor:
+        device = self.device
+        _sync(device)
+        start = time.perf_counter()
+        out = function()
+        _sync(device)
+        stats.denoiser_s += time.perf_counter() - start
+        return out
+
+    def _uncached_steps(
+        self, conditions: dict[str, Condition], guidance: Guidance, batch: int, stats: SamplingStats
+    ) -> Callable[[Tensor, Tensor], Tensor]:
+        """Every step re-encodes the conditions (the model's own forward, or prepare + step backend)."""
+        acc = self.acceleration
+        plain = acc.precision == "fp32" and not acc.compile and self.onnx is None
+
+        def model_fn(x: Tensor, t: Tensor, branch_conditions: dict[str, Condition]) -> Tensor:
+            def run() -> Tensor:
+                if plain:
+                    return self.model(x, t, branch_conditions)
+                return self._denoise(x, t, self.prepare(branch_conditions), None)
+
+            out = self._timed(stats, run)
+            stats.backend_calls += 1
+            stats.nfe += x.shape[0] // batch
+            return out
+
+        def step(x_t: Tensor, t: Tensor) -> Tensor:
+            return guidance.predict(model_fn, x_t, t, conditions, batched=acc.batched_cfg)
+
+        return step
+
+    def _cached_steps(
+        self,
+        conditions: dict[str, Condition],
+        plan: GuidancePlan,
+        batch: int,
+        num_steps: int,
+        stats: SamplingStats,
+    ) -> Callable[[Tensor, Tensor], Tensor]:
+        """Conditions are encoded once per call group; each step only runs the denoiser."""
+        acc = self.acceleration
+        branches = list(plan.branches)
+        groups = [branches] if acc.batched_cfg else [[keep] for keep in branches]
+        encode_start = time.perf_counter()
+        prepared = [self.prepare(expand_branches(conditions, group, batch)) for group in groups]
+        _sync(self.device)
+        stats.encode_s = time.perf_counter() - encode_start
+        caches = [None if acc.dit_cache is None else DiTCacheState(acc.dit_cache, num_steps) for _ in groups]
+
+        def step(x_t: Tensor, t: Tensor) -> Tensor:
+            predictions: list[Tensor] = []
+            for group, context, cache in zip(groups, prepared, caches, strict=True):
+                copies = len(group)
+                x_in = x_t if copies == 1 else _repeat(x_t, copies)  # [B,H,F] -> [copies*B,H,F]
+                t_in = t if copies == 1 else _repeat(t, copies)
+                skipped_before = 0 if cache is None else cache.skipped_steps
+                out = self._timed(stats, functools.partial(self._denoise, x_in, t_in, context, cache))
+                if cache is not None:
+                    cache.advance()
+                if cache is not None and cache.skipped_steps > skipped_before:
+                    stats.skipped_calls += 1
+                else:
+                    stats.backend_calls += 1
+                    stats.nfe += copies
+                # [copies*B,H,F] -> copies x [B,H,F], in branch order
+                predictions.extend(out.reshape((copies, batch) + tuple(out.shape[1:])).unbind(0))
+            return plan.combine(predictions)
+
+        return step

@@ -1,0 +1,720 @@
+"""The composition API: :class:`OMG` turns a checkpoint and raw modality inputs into G1 motion.
+
+::
+
+    from omg_core import OMG
+
+    pipe = OMG.from_pretrained("runs/demo")                 # a checkpoint directory or hub id
+    motion = pipe.generate(text="a karate front kick", seconds=4, seed=0)
+    motion.qpos                                            # (T, 36) float32, world frame, wxyz
+    motion.save("kick.npz")                                # MOTION.npz with meta
+
+    for chunk in pipe.stream(history=motion.qpos[-10:], conditions=timeline):
+        send_to_tracker(chunk.executed_qpos)               # 0.5 s of motion per replan
+
+Inputs are keyword arguments named after the model's modalities
+(``text="..."``, ``audio="song.wav"``, ``human_ref={...}``, ``pico=...``,
+``vision=...``); each goes through its plugin's ``preprocess``. Inputs that
+live in the world frame (human reference joints, VR keypoints) receive the
+anchor of every plan (the last history frame) from the pipeline; see
+:mod:`omg_core.runtime.streaming` for how inputs are windowed in time.
+
+The default history is the G1 standing pose (``G1.stand_qpos``: both soles on
+the floor at the origin, facing +x) held for the model's history length.
+Generation longer than the model's horizon replans autoregressively: by
+default each plan is executed in full (2 s per plan), and ``execute_seconds``
+makes it replan more often, as the real-time loop does.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from omg_core._version import __version__
+from omg_core.diffusion.guidance import (
+    DEFAULT_GUIDANCE_SCALE,
+    HISTORY_KEY,
+    Guidance,
+    ModalityGuidanceConfig,
+)
+from omg_core.errors import CheckpointError, ConfigError, MotionFormatError
+from omg_core.model.conditioning import Condition
+from omg_core.model.denoiser import OMGDenoiser
+from omg_core.model.pretrained import CheckpointConfig
+from omg_core.motion import features
+from omg_core.motion.g1 import G1, QPOS_DIM
+from omg_core.motion.io import Motion, save_motion
+from omg_core.motion.normalizer import Normalizer
+from omg_core.plugins.manager import UnknownModalityError, get_modality
+from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler
+from omg_core.runtime.streaming import (
+    PlanContext,
+    StreamChunk,
+    Timeline,
+    describe_input,
+    window_condition,
+)
+
+__all__ = ["DEFAULT_MODEL_DIR", "OMG", "GeneratedMotion", "GuidanceSpec", "resolve_guidance"]
+
+DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "assets" / "models" / "default"
+"""Where the small model shipped inside the package lives (``OMG.from_pretrained()`` loads it)."""
+
+GuidanceSpec = Guidance | float | int | str | Mapping[str, float] | None
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass
+class GeneratedMotion:
+    """What :meth:`OMG.generate` returns.
+
+    qpos:     (T, 36) float32 world-frame G1 motion (root xyz, root quat wxyz, 29 joints).
+    features: (T, 125) the model's denormalized canonical features; each plan's frames
+              are relative to that plan's anchor (``anchors[i]`` for frames from ``plan_starts[i]``).
+    features_normalized: (T, 125) the same in the model's normalized space.
+    fps:      frames per second.
+    meta:     JSON-ready provenance: conditions, guidance, seed, steps, model, omg version, timings.
+    """
+
+    qpos: np.ndarray
+    features: np.ndarray
+    features_normalized: np.ndarray
+    fps: float
+    meta: dict[str, Any]
+    anchors: np.ndarray
+    plan_starts: list[int] = field(default_factory=list)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.qpos.shape[0])
+
+    @property
+    def duration(self) -> float:
+        return self.num_frames / self.fps
+
+    def to_motion(self, *, body_pos: bool = True, robot: G1 | None = None) -> Motion:
+        """As a :class:`~omg_core.motion.io.Motion` (with FK body positions unless ``body_pos=False``)."""
+        bodies = None
+        if body_pos:
+            g1 = robot if robot is not None else G1.load()
+            bodies = g1.fk(self.qpos.astype(np.float64)).astype(np.float32)  # (T, 30, 3)
+        return Motion(qpos=self.qpos, fps=self.fps, body_pos=bodies, meta=dict(self.meta))
+
+    def save(self, path: str | os.PathLike, *, body_pos: bool = True, robot: G1 | None = None) -> Path:
+        """Write a ``MOTION.npz`` (qpos, fps, body_pos, meta) atomically; returns the path."""
+        return save_motion(path, self.to_motion(body_pos=body_pos, robot=robot))
+
+
+@dataclass
+class _Plan:
+    qpos: np.ndarray  # (H, 36) float64 world frame
+    features: np.ndarray  # (H, 125) raw canonical
+    features_normalized: np.ndarray  # (H, 125)
+    conditions: list[str]
+    guidance: Guidance
+    stats: dict[str, Any]
+    seconds: float
+
+
+# --------------------------------------------------------------------------- guidance
+
+
+def _parse_guidance_text(text: str) -> float | dict[str, float]:
+    """``"2.5"`` -> 2.5; ``"text=3,audio=1.5"`` -> {"text": 3.0, "audio": 1.5}."""
+    text = text.strip()
+    if not text:
+        raise ConfigError("guidance: empty string; give a scale (2.5) or name=scale pairs (text=3,audio=1.5)")
+    if "=" not in text:
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"guidance: {text!r} is neither a number nor name=scale pairs") from None
+    scales: dict[str, float] = {}
+    for part in text.split(","):
+        name, sep, value = part.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ConfigError(f"guidance: {part!r} in {text!r} is not name=scale (e.g. text=3,audio=1.5)")
+        if name in scales:
+            raise ConfigError(f"guidance: {name!r} is given twice in {text!r}")
+        try:
+            scales[name] = float(value)
+        except ValueError:
+            raise ConfigError(f"guidance: the scale of {name!r} in {text!r} is not a number: {value!r}") from None
+    return scales
+
+
+def resolve_guidance(
+    spec: GuidanceSpec, present: list[str], default_scales: Mapping[str, float], *, known: list[str] | None = None
+) -> Guidance:
+    """The :class:`Guidance` for a plan whose conditions are ``present``.
+
+    spec: None -> the paper's defaults: no CFG without modalities, one global scale
+        (2.5) for a single modality, per-modality scales (each modality's configured
+        default, e.g. text 3.0 + audio 1.5) for several; a number -> one global scale;
+        ``{name: scale}`` or ``"text=3,audio=1.5"`` -> per-modality branches (scales
+        for modalities absent from this plan are ignored, the others fall back to
+        their defaults); a :class:`Guidance` as is.
+    known: modality names that may appear in a mapping (default: any).
+    """
+    if isinstance(spec, str):
+        spec = _parse_guidance_text(spec)
+    if isinstance(spec, Guidance):
+        config = spec.config
+        if isinstance(config, ModalityGuidanceConfig):
+            return Guidance.per_modality(
+                {k: v for k, v in config.scales.items() if k in present}, {**default_scales, **config.default_scales}
+            )
+        return spec
+    if spec is None:
+        if not present:
+            return Guidance.none()
+        if len(present) == 1:
+            return Guidance.global_scale(DEFAULT_GUIDANCE_SCALE)
+        return Guidance.from_modality_defaults(default_scales)
+    if isinstance(spec, bool):
+        raise ConfigError(f"guidance: expected a number, a {{modality: scale}} mapping or a Guidance, got {spec!r}")
+    if isinstance(spec, (int, float)):
+        if not math.isfinite(spec):
+            raise ConfigError(f"guidance: the scale must be finite, got {spec}")
+        return Guidance.global_scale(float(spec)) if present else Guidance.none()
+    if isinstance(spec, Mapping):
+        if known is not None:
+            unknown = [name for name in spec if name not in known]
+            if unknown:
+                raise ConfigError(
+                    f"guidance names {', '.join(map(repr, unknown))}, which {'is' if len(unknown) == 1 else 'are'} "
+                    f"not a modality of this model (it has: {', '.join(known) or 'none'})"
+                )
+        return Guidance.per_modality({k: float(v) for k, v in spec.items() if k in present}, default_scales)
+    raise ConfigError(
+        f"guidance: expected None, a number, a {{modality: scale}} mapping, 'text=3,audio=1.5' or a Guidance, "
+        f"got {type(spec).__name__}"
+    )
+
+
+def _guidance_request(spec: GuidanceSpec) -> Any:
+    if isinstance(spec, Guidance):
+        return spec.to_dict()
+    if isinstance(spec, str):
+        return _parse_guidance_text(spec)
+    if isinstance(spec, Mapping):
+        return {str(k): float(v) for k, v in spec.items()}
+    return spec
+
+
+# --------------------------------------------------------------------------- the pipeline
+
+
+def _parse_dtype(dtype: torch.dtype | str | None) -> str:
+    if dtype is None:
+        return "fp32"
+    aliases = {"fp32": "fp32", "float32": "fp32", "float": "fp32", "bf16": "bf16", "bfloat16": "bf16"}
+    if isinstance(dtype, torch.dtype):
+        if dtype == torch.float32:
+            return "fp32"
+        if dtype == torch.bfloat16:
+            return "bf16"
+    elif isinstance(dtype, str) and dtype.lower() in aliases:
+        return aliases[dtype.lower()]
+    raise ConfigError(f"dtype: expected torch.float32 or torch.bfloat16 ('fp32' / 'bf16'), got {dtype!r}")
+
+
+class OMG:
+    """An inference pipeline: a denoiser, its feature normalizer, the robot, and a sampler.
+
+    Build it with :meth:`from_pretrained`. ``acceleration`` chooses the sampler's
+    accelerations (default: batched CFG + context caching, fp32, no DiT cache);
+    every call may override it. ``onnx`` (an export of this model, see
+    :func:`omg_core.runtime.export.export_onnx`) runs the denoiser steps in ONNX Runtime.
+    """
+
+    def __init__(
+        self,
+        model: OMGDenoiser,
+        normalizer: Normalizer,
+        *,
+        config: CheckpointConfig | None = None,
+        source: str | None = None,
+        acceleration: AccelerationConfig | None = None,
+        robot: G1 | None = None,
+        onnx: str | os.PathLike | Any | None = None,
+    ) -> None:
+        if not isinstance(model, OMGDenoiser):
+            raise ConfigError(f"OMG needs an OMGDenoiser, got {type(model).__name__}")
+        if not isinstance(normalizer, Normalizer) or normalizer.num_channels != model.config.feature_dim:
+            raise ConfigError(
+                f"OMG needs the model's feature Normalizer with {model.config.feature_dim} channels, got {normalizer!r}"
+            )
+        self.model = model.eval()
+        self.normalizer = normalizer.to(next(model.parameters()).device)
+        self.config = config
+        self.source = source
+        self.acceleration = acceleration if acceleration is not None else AccelerationConfig()
+        self.robot = robot if robot is not None else G1.load()
+        self.onnx = None
+        if onnx is not None:
+            from omg_core.runtime.export import OnnxDenoiser
+
+            self.onnx = onnx if isinstance(onnx, OnnxDenoiser) else OnnxDenoiser(onnx)
+        self._samplers: dict[AccelerationConfig, GuidedSampler] = {}
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        path_or_hub_id: str | os.PathLike | None = None,
+        *,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype | str | None = None,
+        acceleration: AccelerationConfig | None = None,
+        robot: G1 | str | os.PathLike | None = None,
+        onnx: str | os.PathLike | None = None,
+    ) -> OMG:
+        """Load a checkpoint directory or Hugging Face hub id (None: the model shipped in the package).
+
+        dtype: ``torch.float32`` (default) or ``torch.bfloat16``: the per-step backbone's
+            precision (conditions are always encoded in fp32). Overrides ``acceleration.precision``.
+        robot: the G1 description used for FK and decoding (a :class:`G1`, an MJCF path, or None).
+        onnx: an ONNX export of this checkpoint to run the denoiser steps in ONNX Runtime.
+        """
+        from omg_core.model.pretrained import load_pretrained
+
+        if path_or_hub_id is None:
+            if not (DEFAULT_MODEL_DIR / "config.json").is_file():
+                raise CheckpointError(
+                    "no default model shipped yet: pass a checkpoint directory or hub id, "
+                    "e.g. OMG.from_pretrained('runs/demo') (train one with `omg train`)"
+                )
+            path_or_hub_id = DEFAULT_MODEL_DIR
+        model, normalizer, config = load_pretrained(path_or_hub_id, device=device)
+        if normalizer is None:
+            raise CheckpointError(
+                f"{path_or_hub_id}: the checkpoint has no normalizer.safetensors; generation needs the feature "
+                "statistics the model was trained with (save_pretrained(..., normalizer=...))"
+            )
+        acceleration = acceleration if acceleration is not None else AccelerationConfig()
+        if dtype is not None:
+            acceleration = acceleration.model_copy(update={"precision": _parse_dtype(dtype)})
+        g1 = robot if isinstance(robot, G1) or robot is None else G1.load(robot)
+        return cls(
+            model,
+            normalizer,
+            config=config,
+            source=str(path_or_hub_id),
+            acceleration=acceleration,
+            robot=g1,
+            onnx=onnx,
+        )
+
+    # ------------------------------------------------------------------ properties
+
+    @property
+    def modalities(self) -> list[str]:
+        return self.model.modality_names
+
+    @property
+    def fps(self) -> float:
+        return float(self.config.fps) if self.config is not None else 30.0
+
+    @property
+    def horizon(self) -> int:
+        return self.model.config.horizon
+
+    @property
+    def history_len(self) -> int:
+        return self.model.config.history_len
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def sampler(self, acceleration: AccelerationConfig | None = None) -> GuidedSampler:
+        """The (cached) sampler for ``acceleration`` (default: the pipeline's)."""
+        acceleration = acceleration if acceleration is not None else self.acceleration
+        sampler = self._samplers.get(acceleration)
+        if sampler is None:
+            sampler = self._samplers[acceleration] = GuidedSampler(self.model, acceleration, onnx=self.onnx)
+        return sampler
+
+    def default_guidance_scales(self) -> dict[str, float]:
+        return {name: float(config.guidance_scale) for name, config in self.model.modality_configs.items()}
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "source": self.source,
+            "preset": None if self.config is None else self.config.preset,
+            "modalities": self.modalities,
+            "trained_with_omg": None if self.config is None else self.config.omg_version,
+            "parameters": self.model.num_parameters(),
+        }
+
+    # ------------------------------------------------------------------ history
+
+    def default_history(self) -> np.ndarray:
+        """(L, 36): the robot's standing pose held for the history length."""
+        return np.repeat(np.asarray(self.robot.stand_qpos, dtype=np.float64)[None], self.history_len, axis=0)
+
+    def prepare_history(self, history: Any) -> np.ndarray:
+        """Validated (L, 36) float64 history; shorter ones are padded with their first frame, longer ones cut."""
+        if history is None:
+            return self.default_history()
+        if isinstance(history, torch.Tensor):
+            history = history.detach().cpu().numpy()
+        elif isinstance(history, Motion):
+            history = history.qpos
+        array = np.asarray(history, dtype=np.float64)
+        if array.ndim == 1:
+            array = array[None]  # (36,) -> (1, 36)
+        if array.ndim != 2 or array.shape[1] != QPOS_DIM or array.shape[0] < 1:
+            raise MotionFormatError(
+                f"history: expected G1 qpos of shape (L, {QPOS_DIM}) (root xyz, root quat wxyz, 29 joints), "
+                f"got {array.shape}"
+            )
+        bad = np.argwhere(~np.isfinite(array))
+        if bad.size:
+            frame, column = (int(v) for v in bad[0])
+            raise MotionFormatError(f"history: non-finite value at frame {frame}, column {column}")
+        norms = np.linalg.norm(array[:, 3:7], axis=1)
+        if (norms < 1e-6).any():
+            frame = int(np.flatnonzero(norms < 1e-6)[0])
+            raise MotionFormatError(f"history: frame {frame} has a zero root quaternion (columns 3:7, wxyz)")
+        array = array.copy()
+        array[:, 3:7] /= norms[:, None]
+        length = self.history_len
+        if array.shape[0] < length:
+            pad = np.repeat(array[:1], length - array.shape[0], axis=0)  # the robot held still before the history
+            array = np.concatenate([pad, array], axis=0)
+        return array[-length:]
+
+    def encode_history(self, history_qpos: np.ndarray) -> torch.Tensor:
+        """(L, 36) world qpos -> [1, L, 125] normalized features relative to its last frame."""
+        qpos = torch.from_numpy(np.ascontiguousarray(history_qpos, dtype=np.float64))
+        raw = features.encode(qpos, anchor=-1, g1=self.robot).float()  # (L, 125)
+        return self.normalizer.normalize(raw.to(self.device))[None]  # (L,125) -> [1,L,125]
+
+    # ------------------------------------------------------------------ inputs
+
+    def _check_modalities(self, names: list[str], where: str) -> None:
+        have = self.modalities
+        for name in names:
+            if name == HISTORY_KEY:
+                raise ConfigError(f"{where}: {HISTORY_KEY!r} is not a modality; pass the motion history as history=")
+            if name not in have:
+                try:
+                    get_modality(name)
+                    installed = True
+                except UnknownModalityError:
+                    installed = False
+                hint = (
+                    f"; the '{name}' plugin is installed but this model was not trained with it "
+                    f"(fine-tune: omg finetune --modality {name})"
+                    if installed
+                    else ""
+                )
+                raise ConfigError(
+                    f"{where}: {name!r} is not a modality of this model (it has: {', '.join(have) or 'none'}){hint}"
+                )
+
+    def _plan(
+        self,
+        history_qpos: np.ndarray,
+        timeline: Timeline,
+        *,
+        start_frame: int,
+        chunk_index: int,
+        generator: torch.Generator,
+        steps: int,
+        guidance: GuidanceSpec,
+        acceleration: AccelerationConfig | None,
+    ) -> _Plan:
+        begin = time.perf_counter()
+        fps, horizon = self.fps, self.horizon
+        anchor = history_qpos[-1]
+        conditions: dict[str, Condition] = {
+            HISTORY_KEY: Condition(self.encode_history(history_qpos), torch.ones(1, dtype=torch.bool))
+        }
+
+        def plan_context(offset_s: float) -> PlanContext:
+            return PlanContext(
+                chunk_index=chunk_index,
+                start_frame=start_frame,
+                time_s=start_frame / fps,
+                offset_s=offset_s,
+                fps=fps,
+                horizon=horizon,
+                anchor_qpos=anchor.copy(),
+                history_qpos=history_qpos.copy(),
+            )
+
+        for name in timeline.modalities:
+            spec = get_modality(name)
+            condition = window_condition(
+                spec,
+                self.model.modality_configs[name],
+                timeline.segments_of(name),
+                window_start=start_frame,
+                horizon=horizon,
+                fps=fps,
+                context=plan_context,
+            )
+            if condition is not None:
+                conditions[name] = condition
+        present = [name for name in conditions if name != HISTORY_KEY]
+        resolved = resolve_guidance(guidance, present, self.default_guidance_scales(), known=self.modalities)
+        result = self.sampler(acceleration).sample(
+            conditions, guidance=resolved, num_inference_steps=steps, generator=generator
+        )
+        x0 = result.x0[0]  # [1,H,F] -> [H,F] normalized
+        raw = self.normalizer.denormalize(x0).double().cpu()
+        qpos = features.decode(raw, torch.from_numpy(anchor)).numpy()  # (H, 36) world frame
+        return _Plan(
+            qpos=qpos,
+            features=raw.numpy(),
+            features_normalized=x0.cpu().numpy(),
+            conditions=present,
+            guidance=resolved,
+            stats=result.stats.to_dict(),
+            seconds=time.perf_counter() - begin,
+        )
+
+    # ------------------------------------------------------------------ streaming
+
+    def stream(
+        self,
+        history: Any = None,
+        conditions: Timeline | Mapping[str, Any] | list | None = None,
+        *,
+        plan_seconds: float = 2.0,
+        execute_seconds: float = 0.5,
+        seconds: float | None = None,
+        seed: int = 0,
+        steps: int = 50,
+        guidance: GuidanceSpec = None,
+        closed_loop: bool = False,
+        tracker: str = "pd",
+        acceleration: AccelerationConfig | None = None,
+    ) -> Iterator[StreamChunk]:
+        """Online replanning: plan ``plan_seconds``, execute the first ``execute_seconds``, replan; yields chunks.
+
+        history: (L, 36) qpos of the robot so far (None: standing).
+        conditions: a :class:`Timeline`, or ``{modality: raw}`` held constant.
+        seconds: total executed duration (default: the timeline's end; with an
+            open-ended timeline and no ``seconds`` the stream runs until the caller stops).
+        closed_loop: execute each chunk in MuJoCo with ``tracker`` and replan from the
+            executed state instead of the planned one. Each chunk's simulation starts
+            from the last executed pose with the velocity implied by the plan's first frame.
+        """
+        timeline = Timeline.coerce(conditions)
+        self._check_modalities(timeline.modalities, "stream(conditions=...)")
+        if isinstance(guidance, (Mapping, str)):
+            request = _guidance_request(guidance)
+            if isinstance(request, dict):
+                self._check_modalities(list(request), "stream(guidance=...)")
+        fps, horizon = self.fps, self.horizon
+        plan_frames = round(plan_seconds * fps)
+        execute_frames = round(execute_seconds * fps)
+        if not 1 <= plan_frames <= horizon:
+            raise ConfigError(
+                f"plan_seconds={plan_seconds:g}: must give 1..{horizon} frames at {fps:g} FPS "
+                f"(the model plans at most {horizon / fps:g} s)"
+            )
+        if not 1 <= execute_frames <= plan_frames:
+            raise ConfigError(
+                f"execute_seconds={execute_seconds:g}: must give 1..{plan_frames} frames (at most plan_seconds)"
+            )
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ConfigError(f"steps must be a positive int, got {steps!r}")
+        end_s = seconds if seconds is not None else timeline.end
+        total_frames = None if end_s is None else round(end_s * fps)
+        if total_frames is not None and total_frames < 1:
+            raise ConfigError(f"seconds={end_s!r}: must cover at least one frame at {fps:g} FPS")
+        history_qpos = self.prepare_history(history)
+        return self._stream_chunks(
+            history_qpos,
+            timeline,
+            plan_frames=plan_frames,
+            execute_frames=execute_frames,
+            total_frames=total_frames,
+            seed=seed,
+            steps=steps,
+            guidance=guidance,
+            closed_loop=closed_loop,
+            tracker=tracker,
+            acceleration=acceleration,
+        )
+
+    def _stream_chunks(
+        self,
+        history_qpos: np.ndarray,
+        timeline: Timeline,
+        *,
+        plan_frames: int,
+        execute_frames: int,
+        total_frames: int | None,
+        seed: int,
+        steps: int,
+        guidance: GuidanceSpec,
+        closed_loop: bool,
+        tracker: str,
+        acceleration: AccelerationConfig | None,
+    ) -> Iterator[StreamChunk]:
+        fps = self.fps
+        generator = torch.Generator().manual_seed(int(seed))
+        executor = None
+        if closed_loop:
+            from omg_core.sim.executor import Executor, ExecutorConfig
+
+            executor = Executor(self.robot, ExecutorConfig(ground_offset="none"))
+
+        frame, index = 0, 0
+        while total_frames is None or frame < total_frames:
+            plan = self._plan(
+                history_qpos,
+                timeline,
+                start_frame=frame,
+                chunk_index=index,
+                generator=generator,
+                steps=steps,
+                guidance=guidance,
+                acceleration=acceleration,
+            )
+            count = execute_frames if total_frames is None else min(execute_frames, total_frames - frame)
+            executed = plan.qpos[:count]
+            sim_summary = None
+            if executor is not None:
+                reference = np.concatenate([history_qpos[-1:], executed], axis=0)  # (count+1, 36)
+                result = executor.run(reference, fps, tracker)
+                executed = result.qpos[1:].astype(np.float64)
+                sim_summary = result.summary()
+            chunk = StreamChunk(
+                index=index,
+                start_frame=frame,
+                fps=fps,
+                planned_qpos=plan.qpos[:plan_frames].astype(np.float32),
+                executed_qpos=executed.astype(np.float32),
+                features=plan.features[:plan_frames].astype(np.float32),
+                features_normalized=plan.features_normalized[:plan_frames].astype(np.float32),
+                anchor_qpos=history_qpos[-1].astype(np.float32),
+                conditions=plan.conditions,
+                plan_seconds=plan.seconds,
+                stats={**plan.stats, "guidance": plan.guidance.to_dict()},
+                sim=sim_summary,
+            )
+            yield chunk
+            if not np.isfinite(executed).all():
+                return  # the simulation diverged: there is no state to replan from
+            history_qpos = np.concatenate([history_qpos, executed], axis=0)[-self.history_len :]
+            frame += count
+            index += 1
+
+    # ------------------------------------------------------------------ generation
+
+    def generate(
+        self,
+        history: Any = None,
+        seconds: float = 2.0,
+        seed: int = 0,
+        steps: int = 50,
+        guidance: GuidanceSpec = None,
+        *,
+        execute_seconds: float | None = None,
+        closed_loop: bool = False,
+        acceleration: AccelerationConfig | None = None,
+        **modality_inputs: Any,
+    ) -> GeneratedMotion:
+        """Generate ``seconds`` of motion conditioned on ``modality_inputs`` (keyword = modality name).
+
+        history: (L, 36) qpos the motion continues from (None: the standing pose).
+        guidance: None (paper defaults), a global scale, ``{modality: scale}`` or ``"text=3,audio=1.5"``.
+        execute_seconds: with ``seconds`` beyond the horizon, how much of each plan is kept
+            before replanning (default: the whole horizon).
+        closed_loop: execute every plan in MuJoCo and continue from the executed state;
+            ``qpos`` is then the executed motion (``features`` stay the plans').
+        """
+        inputs = {name: value for name, value in modality_inputs.items() if value is not None}
+        self._check_modalities(list(inputs), "generate()")
+        request = _guidance_request(guidance)
+        if isinstance(request, dict) and not isinstance(guidance, Guidance):
+            self._check_modalities(list(request), "generate(guidance=...)")
+            missing = [name for name in request if name not in inputs]
+            if missing:
+                raise ConfigError(
+                    f"generate(guidance=...): a scale is given for {', '.join(map(repr, missing))} but no such input "
+                    f"(inputs: {', '.join(inputs) or 'none'})"
+                )
+        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
+            raise ConfigError(f"seconds must be a positive number, got {seconds!r}")
+        fps, horizon = self.fps, self.horizon
+        plan_seconds = horizon / fps
+        execute = plan_seconds if execute_seconds is None else execute_seconds
+        begin = time.perf_counter()
+        chunks = list(
+            self.stream(
+                history,
+                Timeline.constant(inputs),
+                plan_seconds=plan_seconds,
+                execute_seconds=execute,
+                seconds=seconds,
+                seed=seed,
+                steps=steps,
+                guidance=guidance,
+                closed_loop=closed_loop,
+                acceleration=acceleration,
+            )
+        )
+        elapsed = time.perf_counter() - begin
+        qpos = np.concatenate([chunk.executed_qpos for chunk in chunks], axis=0)
+        raw = np.concatenate([chunk.features[: chunk.num_executed] for chunk in chunks], axis=0)
+        normalized = np.concatenate([chunk.features_normalized[: chunk.num_executed] for chunk in chunks], axis=0)
+        acc = acceleration if acceleration is not None else self.acceleration
+        meta = {
+            "generator": "omg_core.runtime.OMG.generate",
+            "model": self.describe(),
+            "conditions": {name: describe_input(value) for name, value in inputs.items()},
+            "guidance": chunks[0].stats["guidance"],
+            "guidance_request": request,
+            "seed": int(seed),
+            "steps": int(steps),
+            "seconds": float(seconds),
+            "fps": fps,
+            "history": "stand_qpos" if history is None else f"given ({self.prepare_history(history).shape[0]} frames)",
+            "closed_loop": bool(closed_loop),
+            "acceleration": self.sampler(acc).describe(),
+            "plans": [
+                {
+                    "start_frame": chunk.start_frame,
+                    "frames": chunk.num_executed,
+                    "sampling_ms": chunk.stats["sampling_ms"],
+                    "nfe": chunk.stats["nfe"],
+                }
+                for chunk in chunks
+            ],
+            "wall_seconds": elapsed,
+            "omg_version": __version__,
+        }
+        return GeneratedMotion(
+            qpos=qpos.astype(np.float32),
+            features=raw.astype(np.float32),
+            features_normalized=normalized.astype(np.float32),
+            fps=fps,
+            meta=meta,
+            anchors=np.stack([chunk.anchor_qpos for chunk in chunks]).astype(np.float32),
+            plan_starts=[chunk.start_frame for chunk in chunks],
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"OMG(source={self.source!r}, modalities={self.modalities}, horizon={self.horizon}, "
+            f"fps={self.fps:g}, acceleration={self.acceleration.describe()!r})"
+        )

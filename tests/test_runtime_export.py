@@ -1,0 +1,130 @@
+"""`omg export onnx` and the ONNX Runtime step backend (skipped without the onnx extra)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+import torch
+from plugin_fixtures import constant_plugin_module
+from test_runtime_pipeline import build_checkpoint
+
+from omg_core import OMG
+from omg_core.cli.main import main
+from omg_core.diffusion import HISTORY_KEY, Guidance
+from omg_core.errors import ConfigError
+from omg_core.model import Condition
+from omg_core.model.denoiser import OMGDenoiser
+from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler
+from omg_core.testing import registered_plugin
+
+pytest.importorskip("onnx", reason="the onnx extra is not installed (pip install 'omg[onnx]')")
+pytest.importorskip("onnxruntime", reason="the onnx extra is not installed (pip install 'omg[onnx]')")
+pytest.importorskip("onnxscript", reason="torch's ONNX exporter needs onnxscript (pip install 'omg[onnx]')")
+
+from omg_core.runtime.export import ExportError, OnnxDenoiser, export_onnx
+
+STEPS = 6
+
+
+@pytest.fixture(scope="module")
+def plugin():
+    with registered_plugin(constant_plugin_module(), name="omg-constant-runtime-export"):
+        yield
+
+
+@pytest.fixture(scope="module")
+def run_dir(plugin, tmp_path_factory, g1_models_dir):
+    return build_checkpoint(tmp_path_factory.mktemp("run") / "tiny", g1_models_dir / "stats" / "g1_125d_stats.json")
+
+
+@pytest.fixture(scope="module")
+def cli_export(run_dir, tmp_path_factory):
+    """``omg export onnx --json`` of the tiny checkpoint: (file, JSON report). One export per module (seconds)."""
+    out = tmp_path_factory.mktemp("onnx") / "tiny.onnx"
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        code = main(["export", "onnx", "--model", str(run_dir), "--out", str(out), "--json"])
+    assert code == 0
+    return out, json.loads(stdout.getvalue())
+
+
+@pytest.fixture(scope="module")
+def exported(cli_export):
+    return cli_export[0]
+
+
+def test_cli_export_writes_a_verified_file_with_metadata(run_dir, cli_export):
+    out, report = cli_export
+    assert report["path"] == str(out) and out.is_file() and report["size_bytes"] == out.stat().st_size
+    assert report["inputs"] == ["x_t", "t", "keys", "values", "bias", "last_history_frame", "film"]
+    assert report["outputs"] == ["x0_hat"] and report["max_abs_diff_vs_torch"] < 1e-4
+
+    session = OnnxDenoiser(out)
+    meta = session.metadata
+    assert meta["omg.format"] == "omg-denoiser-onnx" and meta["omg.preset"] == "tiny"
+    assert json.loads(meta["omg.dims"]) == {
+        "feature_dim": 125, "horizon": 60, "history_len": 10, "hidden_dim": 64, "num_layers": 2,
+        "num_heads": 4, "head_dim": 16,
+    }
+    assert [m["kind"] for m in session.modalities] == ["audio", "tag", "constant"]
+    assert meta["omg.source"] == str(run_dir)
+    pipe = OMG.from_pretrained(run_dir)
+    normalizer = session.normalizer()
+    torch.testing.assert_close(normalizer.mean, pipe.normalizer.mean)
+    torch.testing.assert_close(normalizer.std, pipe.normalizer.std)
+
+
+def test_onnxruntime_sampling_matches_pytorch(run_dir, exported, audio_dir):
+    pipe = OMG.from_pretrained(run_dir)
+    onnx_pipe = OMG.from_pretrained(run_dir, onnx=exported)
+    music = str(audio_dir / "trumpet_loop_90bpm.ogg")
+    torch_motion = pipe.generate(tag="walk", audio=music, seconds=2.0, seed=2, steps=STEPS)
+    onnx_motion = onnx_pipe.generate(tag="walk", audio=music, seconds=2.0, seed=2, steps=STEPS)
+    assert "onnxruntime" in onnx_motion.meta["acceleration"]
+    np.testing.assert_allclose(onnx_motion.features_normalized, torch_motion.features_normalized, atol=1e-4)
+
+    # batch and token count are dynamic: 3 branches x batch 2, and an unbatched-CFG run
+    model = pipe.model
+    g = torch.Generator().manual_seed(0)
+    conditions = {
+        HISTORY_KEY: Condition(torch.randn(2, 10, 125, generator=g), torch.ones(2, dtype=torch.bool)),
+        "constant": Condition(torch.randn(2, 60, 3, generator=g), torch.ones(2, 60, dtype=torch.bool)),
+        "tag": Condition(torch.randint(0, 4, (2, 1), generator=g), torch.ones(2, dtype=torch.bool)),
+    }
+    guidance = Guidance.per_modality({"constant": 2.0, "tag": 3.0})
+    x_T = torch.randn(2, 60, 125, generator=g)
+    reference = GuidedSampler(model).sample(conditions, guidance=guidance, num_inference_steps=STEPS, x_T=x_T)
+    for batched in (True, False):
+        result = GuidedSampler(model, AccelerationConfig(batched_cfg=batched), onnx=exported).sample(
+            conditions, guidance=guidance, num_inference_steps=STEPS, x_T=x_T
+        )
+        torch.testing.assert_close(result.x0, reference.x0, atol=1e-4, rtol=0)
+        assert result.stats.backend_calls == (STEPS if batched else 3 * STEPS)
+
+
+def test_onnx_backend_rejects_mismatches(plugin, run_dir, exported, tmp_path):
+    pipe = OMG.from_pretrained(run_dir)
+    with pytest.raises(ConfigError, match="cannot be combined with precision='bf16'"):
+        GuidedSampler(pipe.model, AccelerationConfig(precision="bf16"), onnx=exported)
+    with pytest.raises(ExportError, match="the model has"):
+        GuidedSampler(OMGDenoiser("S", ["tag"]), onnx=exported)
+    with pytest.raises(ExportError, match="this model's modalities need"):
+        GuidedSampler(OMGDenoiser("tiny", ["tag"]), onnx=exported)  # no frame modality: no film input
+    with pytest.raises(ExportError, match="no such ONNX file"):
+        OnnxDenoiser(tmp_path / "missing.onnx")
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"not a protobuf")
+    with pytest.raises(ExportError, match="cannot load it"):
+        OnnxDenoiser(garbage)
+    with pytest.raises(ConfigError, match="written as a .onnx file"):
+        export_onnx(pipe.model, tmp_path / "model.bin")
+
+
+def test_cli_export_errors_are_one_line(tmp_path, capsys):
+    code = main(["export", "onnx", "--model", str(tmp_path / "nothing"), "--out", str(tmp_path / "x.onnx")])
+    captured = capsys.readouterr()
+    assert code == 2 and "no such checkpoint directory" in captured.err and "Traceback" not in captured.err
