@@ -83,6 +83,8 @@ class RenderConfig(BaseModel):
 
 def _backend_candidates(requested: str | None) -> list[str]:
     if requested is not None:
+        if requested not in _BACKEND_LIBRARIES:
+            raise RenderError(f"unknown OpenGL backend {requested!r}; expected one of {sorted(_BACKEND_LIBRARIES)}")
         return [requested]
     from_env = os.environ.get("MUJOCO_GL", "").strip().lower()
     if from_env in _BACKEND_LIBRARIES:
@@ -91,7 +93,8 @@ def _backend_candidates(requested: str | None) -> list[str]:
     return ["egl", "osmesa"]
 
 
-def _load_context_class(backend: str) -> Any:
+def load_context_class(backend: str) -> Any:
+    """MuJoCo's GLContext class for ``backend`` ("egl" | "osmesa"), else RenderError saying why."""
     platform = os.environ.get("PYOPENGL_PLATFORM", "").strip().lower()
     if platform and platform != backend:
         raise RenderError(
@@ -112,7 +115,7 @@ def available_backend(requested: str | None = None) -> str:
     errors = []
     for backend in _backend_candidates(requested):
         try:
-            _load_context_class(backend)
+            load_context_class(backend)
         except RenderError as exc:
             errors.append(str(exc))
             continue
@@ -171,7 +174,7 @@ class MotionRenderer:
         model.vis.quality.offsamples = self.config.multisamples
         _hide_duplicate_collision_geoms(model)
         self.backend = available_backend(self.config.backend)
-        context_class = _load_context_class(self.backend)
+        context_class = load_context_class(self.backend)
         try:
             self._gl = context_class(width, height)
             self._gl.make_current()

@@ -9,9 +9,6 @@ written, forward kinematics places bodies and the camera, and the view is read b
 from __future__ import annotations
 
 import contextlib
-import ctypes.util
-import importlib
-import os
 from typing import Any
 
 import mujoco
@@ -22,59 +19,33 @@ from omg_modalities.vision.scene import VisionScene, validate_qpos
 
 __all__ = ["EgocentricRenderer", "VisionRenderError", "available_backend", "render_egocentric"]
 
-_BACKEND_LIBRARIES = {"egl": "EGL", "osmesa": "OSMesa"}
 
 
 class VisionRenderError(OMGError):
     """No headless OpenGL backend can be used here, or rendering failed."""
 
 
-def _backend_candidates(requested: str | None) -> list[str]:
-    if requested is not None:
-        if requested not in _BACKEND_LIBRARIES:
-            raise VisionRenderError(
-                f"unknown OpenGL backend {requested!r}; expected one of {sorted(_BACKEND_LIBRARIES)}"
-            )
-        return [requested]
-    from_env = os.environ.get("MUJOCO_GL", "").strip().lower()
-    if from_env in _BACKEND_LIBRARIES:
-        return [from_env]
-    # Unset, or a windowed backend (glfw / glx) that an offscreen renderer cannot use.
-    return ["egl", "osmesa"]
-
-
 def _context_class(backend: str) -> Any:
-    platform = os.environ.get("PYOPENGL_PLATFORM", "").strip().lower()
-    if platform and platform != backend:
-        raise VisionRenderError(
-            f"OpenGL backend {backend!r} unavailable: PyOpenGL is set up for {platform!r} in this process "
-            f"(PYOPENGL_PLATFORM={platform}); set MUJOCO_GL={platform} or use a fresh process"
-        )
-    # Look for the library before importing mujoco.<backend>: the import pins PyOpenGL's
-    # platform for the whole process, which would rule out the fallback.
-    if ctypes.util.find_library(_BACKEND_LIBRARIES[backend]) is None:
-        raise VisionRenderError(f"OpenGL backend {backend!r} unavailable: lib{_BACKEND_LIBRARIES[backend]} not found")
+    from omg_core.sim.render import RenderError, load_context_class
+
     try:
-        module = importlib.import_module(f"mujoco.{backend}")
-    except (ImportError, OSError, AttributeError) as exc:
-        raise VisionRenderError(f"OpenGL backend {backend!r} unavailable: {exc}") from exc
-    return module.GLContext
+        return load_context_class(backend)
+    except RenderError as exc:
+        raise VisionRenderError(str(exc)) from None
 
 
 def available_backend(requested: str | None = None) -> str:
-    """The first usable headless OpenGL backend (``"egl"`` or ``"osmesa"``), else VisionRenderError saying why."""
-    errors = []
-    for backend in _backend_candidates(requested):
-        try:
-            _context_class(backend)
-        except VisionRenderError as exc:
-            errors.append(str(exc))
-            continue
-        return backend
-    raise VisionRenderError(
-        "no headless OpenGL backend for egocentric rendering (" + "; ".join(errors) + "). Install Mesa's EGL or "
-        "OSMesa (Debian/Ubuntu: apt-get install libegl1 libosmesa6) and set MUJOCO_GL=egl or MUJOCO_GL=osmesa"
-    )
+    """The first usable headless OpenGL backend (``"egl"`` or ``"osmesa"``), else VisionRenderError saying why.
+
+    The same selection as the core renderer (:func:`omg_core.sim.render.available_backend`).
+    """
+    from omg_core.sim.render import RenderError
+    from omg_core.sim.render import available_backend as core_available_backend
+
+    try:
+        return core_available_backend(requested)
+    except RenderError as exc:
+        raise VisionRenderError(f"egocentric rendering: {exc}") from None
 
 
 class EgocentricRenderer:
