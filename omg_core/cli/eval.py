@@ -31,6 +31,13 @@ def register(app: typer.Typer) -> None:
     app.add_typer(eval_app, name="eval")
 
 
+def _set_threads(threads: int | None) -> None:
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
 def _json_ready(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
@@ -79,12 +86,17 @@ def evaluate(
         bool, typer.Option("--manifest-only", help="Only select the samples and write --out/manifest.json.")
     ] = False,
     device: Annotated[str, typer.Option("--device", help="Torch device of the model and the evaluator.")] = "cpu",
+    threads: Annotated[
+        int | None,
+        typer.Option("--threads", min=1, help="Torch CPU threads (small models on a few shared cores: 1 is fastest)."),
+    ] = None,
     robot: RobotOption = None,
     json_output: JsonOption = False,
 ) -> None:
     """Evaluate a model or a motions folder on one task and print the paper's table for it."""
     if ctx.invoked_subcommand is not None:
         return
+    _set_threads(threads)
     from omg_core.errors import ConfigError
     from omg_core.eval.runner import TASKS, EvalConfig, run_eval, write_manifest_only
 
@@ -182,10 +194,12 @@ def train_evaluator_command(
     split: Annotated[str, typer.Option("--split", help="Split to train on: train | all")] = "train",
     seed: Annotated[int, typer.Option("--seed", help="Seed of initialization and batches.")] = 0,
     device: Annotated[str, typer.Option("--device", help="Torch device to train on.")] = "cpu",
+    threads: Annotated[int | None, typer.Option("--threads", min=1, help="Torch CPU threads.")] = None,
     robot: RobotOption = None,
     json_output: JsonOption = False,
 ) -> None:
     """Train the contrastive text-motion evaluator (symmetric InfoNCE) on a dataset's captioned windows."""
+    _set_threads(threads)
     from omg_core.errors import ConfigError
     from omg_core.eval.evaluator import (
         EVALUATOR_PRESETS,

@@ -530,6 +530,8 @@ def run_eval(
     if config.simulate:
         metrics.update(_tracking(g1, run_generated, fps))
         reference.update(_tracking(g1, run_truth, fps))
+        details["fallen"] = run_generated.fallen.tolist()  # per sample, in manifest order
+        details["real_fallen"] = run_truth.fallen.tolist()
     if config.task in ("human_ref", "pico"):
         metrics.update(_reconstruction(g1, generated, truth))
     if config.task == "pico":
