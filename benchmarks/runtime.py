@@ -5,10 +5,11 @@
     python benchmarks/runtime.py transitions [--model RUN] [--seconds 8] [--json]
 
 ``table`` is ``omg bench`` (see ``omg_core.runtime.bench``). ``realtime``
-streams with the fastest CPU setting (batched CFG + context caching + bf16 +
-DiT cache) on a randomly initialized model of ``--preset`` with a text-like
-context condition and real music (``../shared/data/audio``), and reports the
-planning latency per replan against the 0.5 s execution budget.
+streams on a randomly initialized model of ``--preset`` with a text-like
+context condition and real music (``../shared/data/audio``; 3 CFG branches:
+null, text, audio) with the default setting, the fastest PyTorch setting
+(bf16 + DiT cache) and ONNX Runtime + DiT cache, and reports the planning
+latency per replan against the 0.5 s execution budget.
 ``transitions`` streams a timeline whose conditions switch every 2 s and
 reports joint jerk at the switches and at the replanning seams against
 inside the segments, next to the same statistic of real g1-moves clips. With
@@ -73,42 +74,56 @@ def _random_pipeline(preset: str, modalities: list[Any], directory: Path):
 
 
 def _realtime(args: argparse.Namespace) -> dict[str, Any]:
-    from omg_core.runtime.acceleration import AccelerationConfig
+    from omg_core.runtime.acceleration import AccelerationConfig, DiTCacheConfig
     from omg_core.runtime.bench import (
         BENCH_MODALITY,
         BenchTextConfig,
         bench_modality,
         machine_info,
     )
+    from omg_core.runtime.export import export_onnx, onnx_available
+    from omg_core.runtime.pipeline import OMG
 
     music = str(AUDIO / "brahms_hungarian_dance_5.ogg")
     tokens = np.random.default_rng(0).standard_normal((50, 768)).astype(np.float32)  # cached T5-like embeddings
     results: dict[str, Any] = {"preset": args.preset, "random_init": True, "machine": machine_info().model_dump()}
     with bench_modality(), tempfile.TemporaryDirectory() as scratch:
-        pipe = _random_pipeline(args.preset, [BenchTextConfig(), "audio"], Path(scratch) / "run")
-        for name, acceleration in (
-            ("context_cache", AccelerationConfig()),
-            ("fastest", AccelerationConfig.fastest()),
-        ):
-            stream = pipe.stream(
+        run = Path(scratch) / "run"
+        pipe = _random_pipeline(args.preset, [BenchTextConfig(), "audio"], run)
+        settings = [
+            ("context_cache", pipe, AccelerationConfig()),
+            ("fastest", pipe, AccelerationConfig.fastest()),
+        ]
+        if onnx_available()[0]:
+            onnx_path = Path(scratch) / "step.onnx"
+            export_onnx(pipe.model, onnx_path, verify=False)
+            onnx_pipe = OMG.from_pretrained(run, onnx=onnx_path)
+            settings.append(("onnxruntime_dit_cache", onnx_pipe, AccelerationConfig(dit_cache=DiTCacheConfig())))
+        for name, runner, acceleration in settings:
+            stream = runner.stream(
                 conditions={BENCH_MODALITY: tokens, "audio": music},
                 seconds=0.5 * (args.chunks + 1),
                 steps=args.steps,
                 acceleration=acceleration,
             )
-            latencies = [chunk.plan_seconds for chunk in stream][1:]  # the first plan includes warm-up
+            chunks = list(stream)
+            latencies = [chunk.plan_seconds for chunk in chunks][1:]  # the first plan includes warm-up
             median = statistics.median(latencies)
+            label = runner.sampler(acceleration).describe()
             results[name] = {
-                "acceleration": acceleration.describe(),
+                "acceleration": label,
+                "branches": chunks[-1].stats["branches"],
+                "backend_calls": chunks[-1].stats["backend_calls"],
                 "plan_s_median": median,
+                "plan_s_min": min(latencies),
                 "plan_s_max": max(latencies),
                 "budget_s": 0.5,
                 "keeps_up": median <= 0.5,
             }
             if not args.json:
                 print(
-                    f"{args.preset} {acceleration.describe():45s} plan {median * 1e3:7.1f} ms median, "
-                    f"{max(latencies) * 1e3:7.1f} ms max per replan (budget 500 ms per 0.5 s executed)"
+                    f"{args.preset} {label:58s} plan {median * 1e3:7.1f} ms median, {min(latencies) * 1e3:7.1f} "
+                    f"min, {max(latencies) * 1e3:7.1f} max per replan (budget 500 ms per 0.5 s executed)"
                 )
     return results
 

@@ -74,6 +74,15 @@ def test_generate_errors_are_one_line_messages(run_dir, tmp_path, capsys):
     assert not (tmp_path / "x.npz").exists()
 
 
+def test_generate_without_model_needs_a_shipped_default(tmp_path, capsys, monkeypatch):
+    from omg_core.runtime import pipeline
+
+    monkeypatch.setattr(pipeline, "DEFAULT_MODEL_DIR", tmp_path / "no-default-here")
+    code = main(["generate", "--out", str(tmp_path / "x.npz"), "--text", "a person waves"])
+    captured = capsys.readouterr()
+    assert code == 2 and "no default model shipped yet" in captured.err
+
+
 @pytest.mark.render
 def test_generate_renders(run_dir, tmp_path, capsys):
     from omg_core.sim.render import RenderError, available_backend

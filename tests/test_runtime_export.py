@@ -18,7 +18,7 @@ from omg_core.diffusion import HISTORY_KEY, Guidance
 from omg_core.errors import ConfigError
 from omg_core.model import Condition
 from omg_core.model.denoiser import OMGDenoiser
-from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler
+from omg_core.runtime.acceleration import AccelerationConfig, DiTCacheConfig, GuidedSampler
 from omg_core.testing import registered_plugin
 
 pytest.importorskip("onnx", reason="the onnx extra is not installed (pip install 'omg[onnx]')")
@@ -61,7 +61,7 @@ def test_cli_export_writes_a_verified_file_with_metadata(run_dir, cli_export):
     out, report = cli_export
     assert report["path"] == str(out) and out.is_file() and report["size_bytes"] == out.stat().st_size
     assert report["inputs"] == ["x_t", "t", "keys", "values", "bias", "last_history_frame", "film"]
-    assert report["outputs"] == ["x0_hat"] and report["max_abs_diff_vs_torch"] < 1e-4
+    assert report["outputs"] == ["x0_hat", "block_residual"] and report["max_abs_diff_vs_torch"] < 1e-4
 
     session = OnnxDenoiser(out)
     meta = session.metadata
@@ -106,10 +106,34 @@ def test_onnxruntime_sampling_matches_pytorch(run_dir, exported, audio_dir):
         assert result.stats.backend_calls == (STEPS if batched else 3 * STEPS)
 
 
+def test_onnxruntime_with_the_dit_cache_matches_the_pytorch_cache(run_dir, exported):
+    pipe = OMG.from_pretrained(run_dir)
+    g = torch.Generator().manual_seed(3)
+    conditions = {
+        HISTORY_KEY: Condition(torch.randn(1, 10, 125, generator=g), torch.ones(1, dtype=torch.bool)),
+        "constant": Condition(torch.randn(1, 60, 3, generator=g), torch.ones(1, 60, dtype=torch.bool)),
+        "tag": Condition(torch.randint(0, 4, (1, 1), generator=g), torch.ones(1, dtype=torch.bool)),
+    }
+    x_T = torch.randn(1, 60, 125, generator=g)
+    acceleration = AccelerationConfig(dit_cache=DiTCacheConfig())
+    guidance = Guidance.global_scale(2.5)
+    in_torch = GuidedSampler(pipe.model, acceleration).sample(
+        conditions, guidance=guidance, num_inference_steps=50, x_T=x_T
+    )
+    in_ort = GuidedSampler(pipe.model, acceleration, onnx=exported).sample(
+        conditions, guidance=guidance, num_inference_steps=50, x_T=x_T
+    )
+    assert in_ort.stats.skipped_calls == in_torch.stats.skipped_calls > 0
+    assert in_ort.stats.backend_calls == in_torch.stats.backend_calls
+    torch.testing.assert_close(in_ort.x0, in_torch.x0, atol=1e-4, rtol=0)
+
+
 def test_onnx_backend_rejects_mismatches(plugin, run_dir, exported, tmp_path):
     pipe = OMG.from_pretrained(run_dir)
     with pytest.raises(ConfigError, match="cannot be combined with precision='bf16'"):
         GuidedSampler(pipe.model, AccelerationConfig(precision="bf16"), onnx=exported)
+    with pytest.raises(ConfigError, match="cannot be combined with cache_context=False, compile"):
+        GuidedSampler(pipe.model, AccelerationConfig(cache_context=False, compile=True), onnx=exported)
     with pytest.raises(ExportError, match="the model has"):
         GuidedSampler(OMGDenoiser("S", ["tag"]), onnx=exported)
     with pytest.raises(ExportError, match="this model's modalities need"):

@@ -24,12 +24,13 @@ field of :class:`AccelerationConfig` and each can be switched off:
 ``compile``
     ``torch.compile`` of the block stack as one graph; with the inductor
     backend the weights are frozen into it (``freezing``: constant-folded,
-    oneDNN-prepacked), which is where the CPU gain comes from. Off by
-    default: a cold compile of the B preset takes about a minute (see
-    ``docs/runtime.md`` for the measured gain).
+    oneDNN-prepacked). Off by default: a cold compile of the B preset takes
+    25-60 s and, on the 2-core CPU, gains nothing beyond noise (MEASURED.md
+    found the same; see ``docs/runtime.md``).
 
 The ONNX Runtime path (:mod:`omg_core.runtime.export`) plugs in as the
-per-step backend of the same sampler (``GuidedSampler(model, onnx=...)``).
+per-step backend of the same sampler (``GuidedSampler(model, onnx=...)``),
+with or without the DiT cache.
 
 The reference for every equality check is the plain library path: one
 :meth:`Guidance.predict` per step with ``batched=False`` over ``model.forward``
@@ -41,6 +42,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -74,9 +76,12 @@ __all__ = [
     "PreparedContext",
     "SampleResult",
     "SamplingStats",
+    "cache_signal",
     "combine_modulations",
     "denoise_prepared",
+    "embed_input",
     "expand_branches",
+    "output_head",
     "run_blocks",
 ]
 
@@ -295,7 +300,11 @@ class DiTCacheState:
 
     def store(self, block_input: Tensor, block_output: Tensor) -> None:
         """Remember what the blocks added at a computed step."""
-        self.residual = (block_output - block_input).detach()
+        self.store_residual(block_output - block_input)
+
+    def store_residual(self, residual: Tensor) -> None:
+        """Remember the blocks' residual of a computed step (when a backend returns it directly)."""
+        self.residual = residual.detach()
         self.computed_steps += 1
 
     def reuse(self, block_input: Tensor) -> Tensor:
@@ -338,6 +347,35 @@ def run_blocks(
     return h
 
 
+def embed_input(backbone: MotionDiT, x_t: Tensor, t: Tensor) -> Tensor:
+    """The blocks' input h [B,H,D] = input_proj([x_t, sinusoidal(t)]) (as :meth:`MotionDiT.denoise` computes it)."""
+    cfg = backbone.config
+    batch, frames, _ = x_t.shape
+    if t.dim() == 0:
+        t = t.expand(batch)  # [] -> [B]
+    # Embed t in at least fp32 (as the backbone does): in bf16 neighbouring timesteps collide.
+    t_dtype = torch.float64 if x_t.dtype == torch.float64 else torch.float32
+    t_embed = sinusoidal_timestep_embedding(t.to(x_t.device, t_dtype), cfg.timestep_embed_dim).to(x_t.dtype)  # [B,E]
+    t_embed = t_embed[:, None, :].expand(batch, frames, cfg.timestep_embed_dim)  # [B,E] -> [B,H,E]
+    return backbone.input_proj(torch.cat((x_t, t_embed), dim=-1))  # [B,H,F+E] -> [B,H,D]
+
+
+def cache_signal(h: Tensor, film: Tensor | None) -> Tensor:
+    """The DiT cache's signal: the blocks' input after the first block's FiLM (what its attention sees)."""
+    if film is None:
+        return h
+    scale, shift = film[:, 0].chunk(2, dim=-1)  # [B,layers,H,2D] -> 2 x [B,H,D]
+    return h * (1 + scale) + shift
+
+
+def output_head(backbone: MotionDiT, h: Tensor, prepared: PreparedContext) -> Tensor:
+    """x0_hat [B,H,F] from the blocks' output h [B,H,D]."""
+    x0_hat = backbone.output_proj(backbone.final_norm(h))  # [B,H,F]
+    if backbone.config.x0_residual == "last_history":
+        x0_hat = x0_hat + prepared.last_history_frame.to(x0_hat.dtype)  # [B,1,F] broadcast over H
+    return x0_hat
+
+
 def denoise_prepared(
     backbone: MotionDiT,
     x_t: Tensor,
@@ -351,42 +389,19 @@ def denoise_prepared(
 
     Computes exactly what :meth:`MotionDiT.denoise` computes (the same operations in
     the same order, so the result is bit-identical in fp32) but takes the
-    per-chunk parts precomputed. ``blocks`` replaces :func:`run_blocks` (bound to
-    the backbone) by a callable with the same signature (a compiled one); ``cache`` enables the DiT
-    timestep cache. This function is also what the ONNX export traces.
+    per-chunk parts precomputed: :func:`embed_input`, the block stack
+    (:func:`run_blocks`, or ``blocks``, a callable with its signature such as a
+    compiled one), :func:`output_head`. ``cache`` enables the DiT timestep cache.
     """
-    cfg = backbone.config
-    batch, frames, _ = x_t.shape
-    if t.dim() == 0:
-        t = t.expand(batch)  # [] -> [B]
-    # Embed t in at least fp32 (as the backbone does): in bf16 neighbouring timesteps collide.
-    t_dtype = torch.float64 if x_t.dtype == torch.float64 else torch.float32
-    t_embed = sinusoidal_timestep_embedding(t.to(x_t.device, t_dtype), cfg.timestep_embed_dim).to(x_t.dtype)  # [B,E]
-    t_embed = t_embed[:, None, :].expand(batch, frames, cfg.timestep_embed_dim)  # [B,E] -> [B,H,E]
-    h = backbone.input_proj(torch.cat((x_t, t_embed), dim=-1))  # [B,H,F+E] -> [B,H,D]
-
+    h = embed_input(backbone, x_t, t)
     film, adaln = prepared.film, prepared.adaln
-    compute_blocks = True
+    if cache is not None and not cache.should_compute(cache_signal(h, film)):
+        return output_head(backbone, cache.reuse(h), prepared)
+    args = (h, prepared.rope_cos, prepared.rope_sin, prepared.keys, prepared.values, prepared.bias, film, adaln)
+    h_out = run_blocks(backbone, *args) if blocks is None else blocks(*args)
     if cache is not None:
-        if film is not None:
-            scale, shift = film[:, 0].chunk(2, dim=-1)
-            signal = h * (1 + scale) + shift  # what the first block's attention sees, before its norm
-        else:
-            signal = h
-        compute_blocks = cache.should_compute(signal)
-    if compute_blocks:
-        block_input = h
-        args = (h, prepared.rope_cos, prepared.rope_sin, prepared.keys, prepared.values, prepared.bias, film, adaln)
-        h = run_blocks(backbone, *args) if blocks is None else blocks(*args)
-        if cache is not None:
-            cache.store(block_input, h)
-    else:
-        assert cache is not None
-        h = cache.reuse(h)
-    x0_hat = backbone.output_proj(backbone.final_norm(h))  # [B,H,F]
-    if cfg.x0_residual == "last_history":
-        x0_hat = x0_hat + prepared.last_history_frame.to(x0_hat.dtype)  # [B,1,F] broadcast over H
-    return x0_hat
+        cache.store(h, h_out)
+    return output_head(backbone, h_out, prepared)
 
 
 # --------------------------------------------------------------------------- the sampler
@@ -455,7 +470,8 @@ class GuidedSampler:
         acceleration: the switches (default: :class:`AccelerationConfig`()).
         onnx: an :class:`~omg_core.runtime.export.OnnxDenoiser` (or the path of an
             exported ``.onnx``) to run the per-step denoiser in ONNX Runtime; needs
-            ``cache_context`` and fp32, and cannot be combined with the DiT cache or compile.
+            ``cache_context`` and fp32, and cannot be combined with compile; the DiT cache works
+            with it (skipped steps run the cheap input and output projections in PyTorch).
     """
 
     def __init__(
@@ -463,7 +479,7 @@ class GuidedSampler:
         model: OMGDenoiser,
         acceleration: AccelerationConfig | None = None,
         *,
-        onnx: OnnxDenoiser | str | Any | None = None,
+        onnx: OnnxDenoiser | str | os.PathLike | None = None,
     ) -> None:
         if not isinstance(model, OMGDenoiser):
             raise ConfigError(f"GuidedSampler needs an OMGDenoiser, got {type(model).__name__}")
@@ -482,7 +498,6 @@ class GuidedSampler:
                 for name, bad in (
                     ("cache_context=False", not acc.cache_context),
                     ("precision='bf16'", acc.precision != "fp32"),
-                    ("dit_cache", acc.dit_cache is not None),
                     ("compile", acc.compile),
                 )
                 if bad
@@ -565,7 +580,7 @@ class GuidedSampler:
     def _denoise(self, x_t: Tensor, t: Tensor, prepared: PreparedContext, cache: DiTCacheState | None) -> Tensor:
         """x0_hat [B,H,F] in fp32 from the step backend."""
         if self.onnx is not None:
-            return self.onnx.denoise(x_t, t, prepared)
+            return self.onnx.denoise(x_t, t, prepared, cache=cache, backbone=self.step_backbone())
         out = denoise_prepared(
             self.step_backbone(), x_t.to(prepared.dtype), t, prepared, blocks=self.step_blocks(), cache=cache
         )

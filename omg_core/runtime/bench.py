@@ -4,9 +4,9 @@ One 60-frame chunk (2 s at 30 FPS) is sampled with 50-step DDIM and 2-branch
 classifier-free guidance (a text-like context modality at the paper's global
 scale 2.5) by a **randomly initialized** model of the chosen preset: timing
 does not depend on the weights, and no trained weights ship yet. Each row
-adds one acceleration to the row above it (ONNX Runtime replaces the PyTorch
-step backend of the "context caching" row, since bf16, the DiT cache and
-compile are PyTorch-side):
+adds one acceleration to the row above it; the ONNX Runtime rows replace the
+PyTorch step backend of the "context caching" row (the exported graph is
+fp32, and compile is PyTorch-side):
 
 =================  ============================================================
 eager (naive)      one full forward per branch and step, re-encoding everything
@@ -14,8 +14,9 @@ eager (naive)      one full forward per branch and step, re-encoding everything
 + context caching  conditions, K/V, modulations, RoPE once per chunk
 + bf16             per-step backbone from bf16 weights
 + DiT cache        blocks skipped when the modulated input barely changed
-+ torch.compile    regional compilation of the DiT block
++ torch.compile    the block stack compiled (inductor, weights frozen)
 ONNX Runtime       exported fp32 step on the cached context
+ORT + DiT cache    the same with the DiT cache
 =================  ============================================================
 
 Columns: median sampling ms and denoiser ms over ``repeats`` timed runs after
@@ -72,8 +73,16 @@ __all__ = [
     "run_bench",
 ]
 
-RowName = Literal["eager", "batched_cfg", "context_cache", "bf16", "dit_cache", "compile", "onnxruntime"]
-ROW_NAMES: tuple[str, ...] = ("eager", "batched_cfg", "context_cache", "bf16", "dit_cache", "compile", "onnxruntime")
+ROW_NAMES: tuple[str, ...] = (
+    "eager",
+    "batched_cfg",
+    "context_cache",
+    "bf16",
+    "dit_cache",
+    "compile",
+    "onnxruntime",
+    "onnxruntime_dit_cache",
+)
 _ROW_LABELS = {
     "eager": "eager (naive)",
     "batched_cfg": "+ batched CFG",
@@ -82,6 +91,7 @@ _ROW_LABELS = {
     "dit_cache": "+ DiT cache",
     "compile": "+ torch.compile",
     "onnxruntime": "ONNX Runtime",
+    "onnxruntime_dit_cache": "ONNX Runtime + DiT cache",
 }
 BENCH_MODALITY = "bench_text"
 _T5_BASE_WIDTH = 768
@@ -273,6 +283,7 @@ def _row_configs(dit_cache: DiTCacheConfig) -> dict[str, AccelerationConfig]:
         "dit_cache": cache,
         "compile": compiled,
         "onnxruntime": cached,
+        "onnxruntime_dit_cache": cached.model_copy(update={"dit_cache": dit_cache}),
     }
 
 
@@ -338,7 +349,7 @@ def run_bench(
                 say(f"{row.label} ...")
                 try:
                     onnx = None
-                    if name == "onnxruntime":
+                    if name.startswith("onnxruntime"):
                         from omg_core.runtime.export import (
                             ExportError,
                             export_onnx,
@@ -349,9 +360,10 @@ def run_bench(
                         if not ok:
                             raise ExportError(f"not installed: {missing}")
                         onnx = Path(scratch) / f"{preset}.onnx"
-                        export_start = time.perf_counter()
-                        export_onnx(model, onnx, preset=preset, verify=False)
-                        row.setup_s = time.perf_counter() - export_start
+                        if not onnx.exists():  # one export serves both ONNX rows
+                            export_start = time.perf_counter()
+                            export_onnx(model, onnx, preset=preset, verify=False)
+                            row.setup_s = time.perf_counter() - export_start
                         row.acceleration = f"{acceleration.describe()}+onnxruntime"
                     sampler = GuidedSampler(model, acceleration, onnx=onnx)
                     first_s = None

@@ -11,7 +11,8 @@ PyTorch, and their result enters the graph as plain tensors::
              last_history_frame [B,1,F] float32,
              film [B,layers,H,2D] float32     (only if the model has FiLM modalities),
              adaln [B,layers,H,6D] float32    (only if the model has AdaLN modalities)
-    output   x0_hat [B,H,F] float32
+    outputs  x0_hat [B,H,F] float32,
+             block_residual [B,H,D] float32 (what the block stack added: the DiT cache reuses it)
 
 ``B`` (the CFG-batched batch) and ``N`` (context tokens) are dynamic; ``H`` is
 the model's horizon. The graph traces :func:`denoise_prepared`, the same code
@@ -50,7 +51,14 @@ from omg_core.model.conditioning import Condition
 from omg_core.model.config import MotionDiTConfig
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.normalizer import Normalizer
-from omg_core.runtime.acceleration import PreparedContext, denoise_prepared
+from omg_core.runtime.acceleration import (
+    DiTCacheState,
+    PreparedContext,
+    cache_signal,
+    embed_input,
+    output_head,
+    run_blocks,
+)
 
 __all__ = [
     "ONNX_FORMAT",
@@ -67,6 +75,8 @@ __all__ = [
 ONNX_FORMAT = "omg-denoiser-onnx"
 ONNX_FORMAT_VERSION = 1
 OUTPUT_NAME = "x0_hat"
+RESIDUAL_NAME = "block_residual"
+OUTPUT_NAMES = (OUTPUT_NAME, RESIDUAL_NAME)
 _BASE_INPUTS = ("x_t", "t", "keys", "values", "bias", "last_history_frame")
 _INSTALL_HINT = 'install the ONNX extra: pip install "omg[onnx]" (onnx, onnxruntime, onnxscript)'
 
@@ -88,7 +98,11 @@ def _require_onnx(*names: str) -> None:
 
 
 class DenoiseGraph(nn.Module):
-    """The exported function: one step of :func:`denoise_prepared` with the prepared context as tensors."""
+    """The exported function: one denoising step on the prepared context, as tensors.
+
+    Returns x0_hat and the block stack's residual (its output minus its input), so a
+    DiT cache outside the graph can reuse the residual on the steps it skips.
+    """
 
     def __init__(self, backbone: nn.Module) -> None:
         super().__init__()
@@ -104,9 +118,9 @@ class DenoiseGraph(nn.Module):
         last_history_frame: Tensor,
         film: Tensor | None = None,
         adaln: Tensor | None = None,
-    ) -> Tensor:
-        cfg = self.backbone.config
-        rope_cos, rope_sin = self.backbone.rope.cos_sin(cfg.horizon, device=x_t.device, dtype=x_t.dtype)  # [H,hd]
+    ) -> tuple[Tensor, Tensor]:
+        backbone = self.backbone
+        rope_cos, rope_sin = backbone.rope.cos_sin(backbone.config.horizon, device=x_t.device, dtype=x_t.dtype)
         prepared = PreparedContext(
             keys=tuple(keys.unbind(0)),  # [layers,B,h,N,hd] -> layers x [B,h,N,hd]
             values=tuple(values.unbind(0)),
@@ -117,7 +131,9 @@ class DenoiseGraph(nn.Module):
             rope_sin=rope_sin,
             last_history_frame=last_history_frame,
         )
-        return denoise_prepared(self.backbone, x_t, t, prepared)
+        h = embed_input(backbone, x_t, t)
+        h_out = run_blocks(backbone, h, rope_cos, rope_sin, prepared.keys, prepared.values, bias, film, adaln)
+        return output_head(backbone, h_out, prepared), h_out - h
 
 
 def modulation_kinds(model: OMGDenoiser) -> tuple[bool, bool]:
@@ -214,7 +230,7 @@ def _metadata(
         "omg.modalities": json.dumps([config.model_dump(mode="json") for config in model.modality_configs.values()]),
         "omg.dims": json.dumps(dims),
         "omg.inputs": json.dumps(input_names),
-        "omg.output": OUTPUT_NAME,
+        "omg.outputs": json.dumps(list(OUTPUT_NAMES)),
         "omg.fps": repr(float(fps)),
         "omg.source": source or "",
     }
@@ -296,7 +312,8 @@ def export_onnx(
         "film": {0: batch_dim},
         "adaln": {0: batch_dim},
     }
-    graph = DenoiseGraph(backbone).eval()
+    was_training = backbone.training
+    graph = DenoiseGraph(backbone).eval()  # no dropout in the graph; the model's mode is restored below
     # Only the inputs this model uses are passed (as keywords), so the graph has exactly those inputs.
     kwargs = {name: example[name] for name in input_names}
     try:
@@ -312,7 +329,7 @@ def export_onnx(
                 dynamo=True,
                 dynamic_shapes={name: axes[name] for name in input_names},
                 input_names=input_names,
-                output_names=[OUTPUT_NAME],
+                output_names=list(OUTPUT_NAMES),
                 opset_version=opset,
                 external_data=False,
                 verify=False,
@@ -321,6 +338,8 @@ def export_onnx(
             )
     except Exception as exc:  # exporter failures come as many types; report them as one
         raise ExportError(f"ONNX export of the denoiser failed: {type(exc).__name__}: {exc}") from exc
+    finally:
+        backbone.train(was_training)
     metadata = _metadata(model, normalizer, input_names, preset=preset, fps=fps, source=source)
     program.model.metadata_props.update(metadata)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -336,8 +355,12 @@ def export_onnx(
 
     max_abs_diff = None
     if verify:
-        with torch.no_grad():
-            reference = graph(**kwargs).float().cpu()
+        backbone.eval()
+        try:
+            with torch.no_grad():
+                reference = graph(**kwargs)[0].float().cpu()
+        finally:
+            backbone.train(was_training)
         session = OnnxDenoiser(path)
         feeds = {name: example[name] for name in input_names}
         outputs = session.run_raw({name: value.detach().cpu().numpy() for name, value in feeds.items()})
@@ -347,7 +370,7 @@ def export_onnx(
         seconds=time.perf_counter() - start,
         size_bytes=path.stat().st_size,
         inputs=input_names,
-        outputs=[OUTPUT_NAME],
+        outputs=list(OUTPUT_NAMES),
         opset=None if opset_used is None else int(opset_used),
         max_abs_diff=max_abs_diff,
         metadata=metadata,
@@ -408,6 +431,9 @@ class OnnxDenoiser:
             raise ExportError(
                 f"{self.path}: graph inputs {session_inputs} do not match the recorded omg.inputs {self.input_names}"
             )
+        session_outputs = [item.name for item in self.session.get_outputs()]
+        if session_outputs != list(OUTPUT_NAMES):
+            raise ExportError(f"{self.path}: graph outputs {session_outputs}, expected {list(OUTPUT_NAMES)}")
         self.providers = self.session.get_providers()
 
     @property
@@ -437,13 +463,36 @@ class OnnxDenoiser:
 
     def run_raw(self, feeds: dict[str, np.ndarray]) -> np.ndarray:
         """Run the graph on numpy inputs named as in ``input_names``; returns x0_hat as numpy."""
+        return self._run(feeds)[0]
+
+    def _run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         missing = [name for name in self.input_names if name not in feeds]
         if missing:
             raise ExportError(f"{self.path}: missing inputs {missing} (the graph takes {self.input_names})")
-        return self.session.run([OUTPUT_NAME], {name: feeds[name] for name in self.input_names})[0]
+        return self.session.run(list(OUTPUT_NAMES), {name: feeds[name] for name in self.input_names})
 
-    def denoise(self, x_t: Tensor, t: Tensor, prepared: PreparedContext) -> Tensor:
-        """x0_hat [B,H,F] float32 (on x_t's device) for x_t [B,H,F], t [B], a fp32 prepared context."""
+    def denoise(
+        self,
+        x_t: Tensor,
+        t: Tensor,
+        prepared: PreparedContext,
+        *,
+        cache: DiTCacheState | None = None,
+        backbone: nn.Module | None = None,
+    ) -> Tensor:
+        """x0_hat [B,H,F] float32 (on x_t's device) for x_t [B,H,F], t [B], a fp32 prepared context.
+
+        With a DiT ``cache`` the step is decided in PyTorch (``backbone``: the exported
+        model's backbone computes the blocks' input): a computed step runs the graph
+        and keeps its ``block_residual``; a skipped one only runs the input and output
+        projections.
+        """
+        if cache is not None:
+            if backbone is None:
+                raise ExportError("the DiT cache with the ONNX backend needs the model's backbone for the projections")
+            h = embed_input(backbone, x_t.float(), t)
+            if not cache.should_compute(cache_signal(h, prepared.film)):
+                return output_head(backbone, cache.reuse(h), prepared).float()
         tensors = {"x_t": x_t, "t": t.to(torch.int64), **_prepared_inputs(prepared)}
         for name in ("film", "adaln"):
             if name in self.input_names and name not in tensors:
@@ -454,5 +503,7 @@ class OnnxDenoiser:
         for name in self.input_names:
             dtype = torch.int64 if name == "t" else torch.float32
             feeds[name] = tensors[name].detach().to("cpu", dtype).numpy()
-        out = self.run_raw(feeds)
-        return torch.from_numpy(out).to(x_t.device)
+        x0_hat, residual = self._run(feeds)
+        if cache is not None:
+            cache.store_residual(torch.from_numpy(residual).to(x_t.device))
+        return torch.from_numpy(x0_hat).to(x_t.device)

@@ -34,7 +34,7 @@ import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -63,6 +63,9 @@ from omg_core.runtime.streaming import (
     describe_input,
     window_condition,
 )
+
+if TYPE_CHECKING:
+    from omg_core.runtime.export import OnnxDenoiser
 
 __all__ = ["DEFAULT_MODEL_DIR", "OMG", "GeneratedMotion", "GuidanceSpec", "resolve_guidance"]
 
@@ -249,7 +252,7 @@ class OMG:
         source: str | None = None,
         acceleration: AccelerationConfig | None = None,
         robot: G1 | None = None,
-        onnx: str | os.PathLike | Any | None = None,
+        onnx: str | os.PathLike | OnnxDenoiser | None = None,
     ) -> None:
         if not isinstance(model, OMGDenoiser):
             raise ConfigError(f"OMG needs an OMGDenoiser, got {type(model).__name__}")
@@ -291,7 +294,7 @@ class OMG:
         from omg_core.model.pretrained import load_pretrained
 
         if path_or_hub_id is None:
-            if not (DEFAULT_MODEL_DIR / "config.json").is_file():
+            if not DEFAULT_MODEL_DIR.is_dir():
                 raise CheckpointError(
                     "no default model shipped yet: pass a checkpoint directory or hub id, "
                     "e.g. OMG.from_pretrained('runs/demo') (train one with `omg train`)"

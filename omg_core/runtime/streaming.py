@@ -20,7 +20,9 @@ How a raw input is moved to an offset and put in the plan's anchor frame
 2. an object with ``with_anchor()`` (``HumanReference``, ``PicoKeypoints``)
    gets the plan's anchor, and its ``start_time`` is advanced by the offset;
 3. a mapping gets ``anchor_qpos`` set and ``start_time`` advanced (the
-   mapping form of the built-in ``human_ref`` and ``pico`` inputs);
+   mapping form of the built-in ``human_ref`` and ``pico`` inputs; a mapping
+   without ``start_time`` or ``timestamps`` is taken to start at time 0 — pass
+   a ``PicoKeypoints`` for a recording on its own clock);
 4. anything else (an audio path, a feature array, a command vector) is
    preprocessed from its start over ``offset + n`` frames and sliced, which is
    exact for inputs that are plain per-frame sequences.
@@ -259,8 +261,11 @@ def window_input(raw: Any, *, offset_s: float, anchor_qpos: np.ndarray) -> tuple
             moved = dataclasses.replace(moved, start_time=base + offset_s)
         return moved, True
     if isinstance(raw, Mapping):
-        base = _base_start_time(raw.get("start_time"), raw.get("timestamps"))
-        return {**raw, "anchor_qpos": anchor, "start_time": base + offset_s}, True
+        moved = {**raw, "anchor_qpos": anchor}
+        # Without a start_time the input starts at its own first sample; only a later window needs one.
+        if raw.get("start_time") is not None or offset_s > 0:
+            moved["start_time"] = _base_start_time(raw.get("start_time"), raw.get("timestamps")) + offset_s
+        return moved, True
     return raw, False
 
 
