@@ -18,7 +18,11 @@ from omg_core.diffusion import HISTORY_KEY, Guidance
 from omg_core.errors import ConfigError
 from omg_core.model import Condition
 from omg_core.model.denoiser import OMGDenoiser
-from omg_core.runtime.acceleration import AccelerationConfig, DiTCacheConfig, GuidedSampler
+from omg_core.runtime.acceleration import (
+    AccelerationConfig,
+    DiTCacheConfig,
+    GuidedSampler,
+)
 from omg_core.testing import registered_plugin
 
 pytest.importorskip("onnx", reason="the onnx extra is not installed (pip install 'omg[onnx]')")

@@ -119,3 +119,16 @@ def test_help_lists_the_options(capsys):
     text = capsys.readouterr().out
     for option in ("--modality", "--from", "--fraction", "--freeze-backbone"):
         assert option in text
+
+
+def test_resume_needs_only_the_run_directory(tmp_path, capsys, train_dataset_dir):  # noqa: F811
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(train_dataset_dir), "--out", str(run), "--preset", "tiny", "--steps", "2",
+                 "--batch-size", "4", "--modalities", "human_ref", *FAST]) == 0
+    capsys.readouterr()
+    code, out, _ = _train(capsys, "--out", str(run), "--resume", "--steps", "3", "--json")  # the rest: the saved config
+    assert code == 0
+    summary = json.loads(out)
+    assert summary["resumed_from"] == 2 and summary["steps"] == 3
+    model, _, _ = load_pretrained(run)
+    assert model.modality_names == ["human_ref"]

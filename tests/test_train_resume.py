@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 from test_train_batching import train_dataset_dir  # noqa: F401  (shared session fixture)
 
+from omg_core.cli.main import main
 from omg_core.model.pretrained import load_pretrained
 
 STEPS, CHECKPOINT_EVERY = 30, 10
@@ -85,11 +86,10 @@ def test_sigkill_after_a_checkpoint_then_resume_matches_the_uninterrupted_run(
     summary = json.loads(resumed.stdout)
     assert summary["steps"] == STEPS and summary["resumed_from"] >= CHECKPOINT_EVERY
 
+    # the uninterrupted reference runs in this process (one thread, as the subprocesses): same code, no start-up
     straight = tmp_path / "straight"
-    reference = subprocess.run(
-        _command(train_dataset_dir, straight, encoder), env=_env(), capture_output=True, text=True, check=False
-    )
-    assert reference.returncode == 0, reference.stderr
+    assert torch.get_num_threads() == 1
+    assert main(_command(train_dataset_dir, straight, encoder)[3:]) == 0
 
     assert _records(killed) == _records(straight)  # every train and val record, bit-for-bit
     assert len(_records(straight)) == STEPS + 3  # val at 12, 24 and the end

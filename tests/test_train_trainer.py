@@ -106,12 +106,12 @@ def test_existing_run_needs_resume_and_resume_refuses_changed_batches(base_run, 
 def test_modality_dropout_follows_each_plugin_config(tmp_path, train_dataset_dir):  # noqa: F811
     config = tiny_config(train_dataset_dir, modalities={"audio": {}, "human_ref": {}, "pico": {"dropout": 0.7}})
     trainer = Trainer(config, tmp_path / "run")
-    total = 20_000
+    total = 4000  # seeded draws: the rates below are fixed numbers, within ~3 standard errors of p
     _, _, keep = trainer.draw(total, torch.arange(total), 0, 0)
     rates = {name: 1 - kept.float().mean().item() for name, kept in keep.items()}
-    assert rates["audio"] == pytest.approx(0.1, abs=0.01)  # paper: audio 0.1
-    assert rates["human_ref"] == pytest.approx(0.5, abs=0.015)  # paper: human reference 0.5
-    assert rates["pico"] == pytest.approx(0.7, abs=0.015)  # overridden in the run config
+    assert rates["audio"] == pytest.approx(0.1, abs=0.015)  # paper: audio 0.1
+    assert rates["human_ref"] == pytest.approx(0.5, abs=0.025)  # paper: human reference 0.5
+    assert rates["pico"] == pytest.approx(0.7, abs=0.025)  # overridden in the run config
     # the same step draws the same values; draws are per sample, independent of the rows asked for
     t1, n1, k1 = trainer.draw(8, torch.arange(8), 0, 5)
     t2, n2, k2 = trainer.draw(8, torch.tensor([1, 3, 5, 7]), 0, 5)

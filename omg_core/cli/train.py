@@ -37,7 +37,12 @@ BatchOption = Annotated[
 ]
 LrOption = Annotated[float | None, typer.Option("--lr", min=0.0, help="Peak learning rate.", show_default=False)]
 ResumeOption = Annotated[
-    bool, typer.Option("--resume", help="Continue from the latest checkpoint in --out (fresh if there is none).")
+    bool,
+    typer.Option(
+        "--resume",
+        help="Continue from the latest checkpoint in --out (fresh if there is none), with the run's saved config "
+        "unless options change it.",
+    ),
 ]
 DeviceOption = Annotated[
     str | None, typer.Option("--device", help="auto, cpu, cuda or cuda:N.", show_default=False)
@@ -50,7 +55,25 @@ def register(app: typer.Typer) -> None:
     app.command("finetune")(finetune)
 
 
-def _build_config(config_file: Path | None, options: dict[str, Any], sets: list[str] | None, modalities: str | None):
+def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    """``update``'s fields over ``base``'s, table by table."""
+    merged = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def _build_config(
+    config_file: Path | None,
+    options: dict[str, Any],
+    sets: list[str] | None,
+    modalities: str | None,
+    resume_from: Path | None = None,
+) -> Any:
+    """Defaults (or, when resuming, the run's saved config) < file < options < --set."""
     from omg_core.train.config import (
         TrainConfig,
         apply_overrides,
@@ -58,7 +81,12 @@ def _build_config(config_file: Path | None, options: dict[str, Any], sets: list[
         parse_override,
     )
 
-    data = load_config_file(config_file) if config_file is not None else {}
+    data: dict[str, Any] = {}
+    saved = None if resume_from is None else resume_from / "train_config.json"
+    if saved is not None and saved.is_file():
+        data = json.loads(saved.read_text(encoding="utf-8"))
+    if config_file is not None:
+        data = _merge(data, load_config_file(config_file))
     if modalities is not None:
         names = [name.strip() for name in modalities.split(",") if name.strip()]
         configured = data.get("modalities") or {}
@@ -154,7 +182,7 @@ def train(
         "device": device,
         "seed": seed,
     }
-    config = _build_config(config_file, options, sets, modalities)
+    config = _build_config(config_file, options, sets, modalities, out if resume else None)
     if config.finetune is not None:
         from omg_core.errors import ConfigError
 
@@ -205,5 +233,5 @@ def finetune(
         "device": device,
         "seed": seed,
     }
-    config = _build_config(config_file, options, sets, None)
+    config = _build_config(config_file, options, sets, None, out if resume else None)
     _run(config, out, resume, json_output)
