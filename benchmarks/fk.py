@@ -3,18 +3,21 @@
 Concatenates g1-moves clips (30 FPS) to ``--frames`` frames, computes the 30
 body positions with ``mujoco.mj_kinematics`` frame by frame and with
 ``G1.fk`` in one batched call, checks that both agree, and reports timings
-(median over ``--repeats`` interleaved runs; shared machines are noisy). Both
+(median over ``--repeats`` interleaved runs in rotating order, after a warm-up
+of each; shared machines are noisy). Both
 wall-clock and process CPU time are reported: on a machine shared with other
 jobs, CPU time is the steadier measure (it leaves out time spent descheduled).
 
     python benchmarks/fk.py                  # table
     python benchmarks/fk.py --json           # machine-readable
-    python benchmarks/fk.py --threads 1 --frames 20000 --mjcf ../shared/g1/g1_29dof.xml
+    python benchmarks/fk.py --threads 1,2    # a row per torch thread count
+    python benchmarks/fk.py --frames 20000 --mjcf ../shared/g1/g1_29dof.xml
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import platform
@@ -87,6 +90,34 @@ def timed(fn: Callable[[], object]) -> tuple[float, float]:
     return time.perf_counter() - start, time.process_time() - start_cpu
 
 
+def with_threads(fn: Callable[[], object], threads: int) -> Callable[[], object]:
+    """``fn`` run with ``threads`` torch intra-op threads (restored afterwards)."""
+
+    def run() -> object:
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            return fn()
+        finally:
+            torch.set_num_threads(before)
+
+    return run
+
+
+def parse_threads(text: str) -> list[int]:
+    try:
+        counts = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--threads: expected counts like 1 or 1,2, got {text!r}"
+        ) from None
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(
+            f"--threads: counts must be >= 1, got {text!r}"
+        )
+    return counts
+
+
 def cpu_name() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -115,13 +146,13 @@ def main(argv: list[str] | None = None) -> int:
         "--data", type=Path, default=DEFAULT_DATA, help="g1-moves folder"
     )
     parser.add_argument(
-        "--repeats", type=int, default=7, help="timed runs per method (default 7)"
+        "--repeats", type=int, default=15, help="timed runs per method (default 15)"
     )
     parser.add_argument(
         "--threads",
-        type=int,
-        default=None,
-        help="torch intra-op threads (default: torch's)",
+        type=parse_threads,
+        default=[1],
+        help="torch intra-op thread counts, one row each, e.g. 1,2 (default 1; MuJoCo is single-threaded)",
     )
     parser.add_argument(
         "--device", default="cpu", help="torch device for the batched FK (default cpu)"
@@ -130,15 +161,16 @@ def main(argv: list[str] | None = None) -> int:
         "--json", action="store_true", help="print one JSON object instead of a table"
     )
     args = parser.parse_args(argv)
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
 
     robot = G1.load(args.mjcf)
     qpos = load_motion(args.data, args.frames)
     baseline = mujoco_loop(robot, qpos)
-    reference = baseline().copy()
+    reference = baseline().copy()  # also the MuJoCo side's warm-up
 
-    variants: dict[str, tuple[torch.dtype, Callable[[], torch.Tensor]]] = {}
+    methods: dict[str, Callable[[], object]] = {"mujoco loop": baseline}
+    errors: dict[str, float] = {"mujoco loop": 0.0}
     for dtype in (torch.float64, torch.float32):
         tensor = torch.from_numpy(qpos).to(device=args.device, dtype=dtype)
 
@@ -148,19 +180,29 @@ def main(argv: list[str] | None = None) -> int:
                 torch.cuda.synchronize()
             return out
 
-        variants[f"torch {str(dtype).removeprefix('torch.')}"] = (dtype, run)
-    errors = {}
-    for name, (_, run) in variants.items():
-        errors[name] = float(np.abs(run().double().cpu().numpy() - reference).max())
-        run()  # warm-up
+        name = f"torch {str(dtype).removeprefix('torch.')}"
+        error = float(np.abs(run().double().cpu().numpy() - reference).max())
+        for threads in args.threads:
+            label = name if args.threads == [1] else f"{name} ({threads} thr)"
+            methods[label] = with_threads(run, threads)
+            errors[label] = error
+            methods[label]()  # warm-up
 
-    times: dict[str, list[tuple[float, float]]] = {"mujoco loop": []} | {
-        name: [] for name in variants
-    }
-    for _ in range(args.repeats):  # interleaved, so load changes hit every method alike
-        times["mujoco loop"].append(timed(baseline))
-        for name, (_, run) in variants.items():
-            times[name].append(timed(run))
+    # Interleaved, so load changes hit every method alike; the order rotates so none always runs
+    # right after the same neighbour (caches, frequency). No garbage collection while timing.
+    names = list(methods)
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in names}
+    load_before = os.getloadavg()
+    gc.collect()
+    gc.disable()
+    try:
+        for repeat in range(args.repeats):
+            shift = repeat % len(names)
+            for name in names[shift:] + names[:shift]:
+                times[name].append(timed(methods[name]))
+    finally:
+        gc.enable()
+    load_after = os.getloadavg()
 
     base_median = statistics.median(wall for wall, _ in times["mujoco loop"])
     base_cpu_median = statistics.median(cpu for _, cpu in times["mujoco loop"])
@@ -178,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
                 "speedup": base_median / median,
                 "cpu_median_ms": 1e3 * cpu_median,
                 "cpu_speedup": base_cpu_median / cpu_median,
-                "max_error_m": 0.0 if name == "mujoco loop" else errors[name],
+                "max_error_m": errors[name],
             }
         )
     result = {
@@ -190,14 +232,19 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {
             "cpu": cpu_name(),
             "cores": os.cpu_count(),
-            "torch_threads": torch.get_num_threads(),
+            "torch_threads": args.threads,
+            "load_average_1min": [round(load_before[0], 2), round(load_after[0], 2)],
             "torch": torch.__version__,
             "mujoco": mujoco.__version__,
             "python": platform.python_version(),
         },
         "results": rows,
     }
-    float64_error = errors["torch float64"]
+    float64_error = errors[
+        "torch float64"
+        if args.threads == [1]
+        else f"torch float64 ({args.threads[0]} thr)"
+    ]
     ok = float64_error < FLOAT64_TOLERANCE_M
     result["agrees_with_mujoco"] = ok
 
@@ -206,20 +253,21 @@ def main(argv: list[str] | None = None) -> int:
     else:
         m = result["machine"]
         print(
-            f"FK of {args.frames} real frames, {robot.mjcf_path.name}, {args.repeats} runs (median)"
+            f"FK of {args.frames} real frames, {robot.mjcf_path.name}, {args.repeats} interleaved runs (median)"
         )
+        load = m["load_average_1min"]
         print(
-            f"{m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads), ",
+            f"{m['cpu']}, {m['cores']} cores, load {load[0]:.2f}-{load[1]:.2f}, torch {m['torch']}, ",
             end="",
         )
         print(f"mujoco {m['mujoco']}")
         print(
-            f"{'method':<15}{'median ms':>11}{'min ms':>9}{'us/frame':>10}{'speedup':>9}"
+            f"{'method':<24}{'median ms':>11}{'min ms':>9}{'us/frame':>10}{'speedup':>9}"
             f"{'cpu ms':>9}{'cpu speedup':>13}{'max |dpos| m':>14}"
         )
         for row in rows:
             print(
-                f"{row['method']:<15}{row['median_ms']:>11.2f}{row['min_ms']:>9.2f}{row['us_per_frame']:>10.3f}"
+                f"{row['method']:<24}{row['median_ms']:>11.2f}{row['min_ms']:>9.2f}{row['us_per_frame']:>10.3f}"
                 f"{row['speedup']:>8.1f}x{row['cpu_median_ms']:>9.2f}{row['cpu_speedup']:>12.1f}x"
                 f"{row['max_error_m']:>14.2e}"
             )

@@ -28,9 +28,9 @@ if TYPE_CHECKING:
 
     from omg_core.model.conditioning import Condition, ContextTokens, FrameModulation
     from omg_core.plugins.manager import PluginInfo
-    from omg_core.plugins.spec import ModalityConfig, ModalitySpec
+    from omg_core.plugins.spec import ModalityConfig, ModalitySpec, MotionWindow
 
-__all__ = ["check_modality", "registered_modality", "registered_plugin"]
+__all__ = ["check_modality", "example_motion_window", "registered_modality", "registered_plugin"]
 
 # Seed of the parameter perturbation and the fresh rebuild used by the state_dict round trip.
 _PERTURB_SEED = 1234
@@ -111,7 +111,7 @@ def _run_checks(
     from torch import nn
 
     from omg_core.errors import PluginError
-    from omg_core.model.conditioning import drop
+    from omg_core.model.conditioning import Condition, drop
     from omg_core.plugins.spec import validate_modality_spec
 
     try:
@@ -201,6 +201,31 @@ def _run_checks(
                 f"{what} must reach the backbone fully masked (no effect), but its output mask has "
                 f"{int(absent_output.mask.sum())} True entries",
             )
+
+    # -- derived from the motion (optional hook)
+    from omg_core.plugins.spec import derives_from_motion, validate_derived_condition
+
+    if derives_from_motion(spec):
+        window = example_motion_window(batch_size, horizon=horizon, fps=fps)
+        derived = checker.call("from_motion(example_motion_window())", spec.from_motion, window, config)
+        checker.expect(derived is not None, "from_motion() returned None for a walking, turning example window")
+        try:
+            validate_derived_condition(spec, config, derived, batch_size=batch_size, horizon=horizon)
+        except PluginError as exc:
+            checker.fail(str(exc))
+        again = checker.call("from_motion() (second call)", spec.from_motion, window, config)
+        checker.expect(
+            torch.equal(again.value, derived.value) and torch.equal(again.mask, derived.mask),
+            "from_motion() is not deterministic: two calls on the same window differ",
+        )
+        checker.expect(bool(derived.mask.any()), "from_motion() gave an all-False mask on the example window")
+        one = Condition(derived.value[:1], derived.mask[:1], None if derived.extra is None else {
+            key: tensor[:1] for key, tensor in derived.extra.items()
+        })
+        mixed = checker.call("collate([from_motion()[:1], null_condition(1)])", spec.collate, [one, null_one])
+        checker.expect(mixed.batch_size == 2, f"collate([derived, null]) gave batch {mixed.batch_size}, expected 2")
+        with torch.no_grad():
+            _check_output(checker, spec, module, derived, "from_motion()", hidden_dim, num_layers, horizon)
 
     # -- gradients reach every trainable parameter (also what DDP needs)
     _perturb(module)
@@ -342,6 +367,41 @@ def _check_output(
         valid = output.tokens[output.mask]  # [valid tokens, D]
         checker.expect(bool(torch.isfinite(valid).all()), f"context adapter on {what}: non-finite tokens")
     return output
+
+
+def example_motion_window(
+    batch_size: int = 2, *, history_len: int = 10, horizon: int = 60, fps: float = 30.0
+) -> MotionWindow:
+    """A deterministic :class:`~omg_core.plugins.spec.MotionWindow` of G1 motion for ``from_motion`` tests.
+
+    Sample ``b`` starts at a different place and heading, walks forward at 0.5 m/s while
+    turning (0.3 + 0.2·b rad/s) and swings its arms; the anchor is the last history frame.
+    """
+    import math
+
+    import numpy as np
+    import torch
+
+    from omg_core.motion.g1 import G1
+    from omg_core.motion.rotations import quat_from_yaw
+    from omg_core.plugins.spec import MotionWindow
+
+    g1 = G1.load()
+    frames = history_len + horizon
+    time = torch.arange(frames, dtype=torch.float64) / fps  # (T,)
+    qpos = torch.tensor(np.asarray(g1.stand_qpos), dtype=torch.float64).repeat(batch_size, frames, 1)  # (36,) -> (B, T, 36)
+    for b in range(batch_size):
+        rate = 0.3 + 0.2 * b
+        yaw = 0.7 * b + rate * time  # (T,)
+        # integrate a forward speed of 0.5 m/s along the turning heading, from a per-sample start
+        qpos[b, :, 0] = 0.4 * b + 0.5 * (torch.sin(yaw) - math.sin(0.7 * b)) / rate
+        qpos[b, :, 1] = -0.3 * b - 0.5 * (torch.cos(yaw) - math.cos(0.7 * b)) / rate
+        qpos[b, :, 3:7] = quat_from_yaw(yaw)
+        swing = 0.4 * torch.sin(2.0 * math.pi * time)
+        qpos[b, :, 7 + g1.joint_index("left_shoulder_pitch_joint")] = swing
+        qpos[b, :, 7 + g1.joint_index("right_shoulder_pitch_joint")] = -swing
+    qpos = qpos.to(torch.float32)
+    return MotionWindow(qpos=qpos, anchor_qpos=qpos[:, history_len - 1].clone(), history_len=history_len, fps=fps)
 
 
 def _perturb(module: nn.Module) -> None:

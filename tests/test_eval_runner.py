@@ -113,6 +113,18 @@ def test_text_table_manifest_plot_and_motions_round_trip(work, evaluator, capsys
                 "track_g_mpjpe_mm", "track_e_vel_mm", "track_e_acc_mm", "fall_rate", "j_limit_rate"):
         assert columns[key]["model"] is not None, key
     assert 0.0 <= columns["r1"]["model"] <= columns["r3"]["model"] <= 1.0
+    # Ground-truth reconstruction over the whole horizon and the repeat-last baseline, by the same code.
+    for key in ("mpjpe_mm", "g_mpjpe_mm", "jerk_ratio"):
+        assert columns[key]["model"] is not None and columns[key]["model"] > 0.0, key
+    assert payload["baseline"]["name"] == "repeat-last"
+    baseline = payload["baseline"]["metrics"]
+    assert set(baseline) == set(payload["metrics"])  # every column, the text ones included
+    assert baseline["jerk"] == 0.0 and baseline["jerk_ratio"] == 0.0  # a held pose does not move
+    assert baseline["mpjpe_mm"] > 0.0 and columns["mpjpe_mm"]["baseline"] == baseline["mpjpe_mm"]
+    assert "fallen" in payload["details"] and "baseline_fallen" in payload["details"]
+    bar = payload["details"]["quality_bar"]
+    assert bar["beats_baseline_gt_mpjpe"] == (payload["metrics"]["mpjpe_mm"] < baseline["mpjpe_mm"])
+    assert bar["jerk_ratio"] == payload["metrics"]["jerk_ratio"]
     assert columns["r3"]["model_display"] == f"{100 * columns['r3']['model']:.2f}"  # percent, as the paper shows
     assert payload["details"]["text"]["r_precision_batch"] == 6
 
@@ -153,9 +165,10 @@ def test_audio_human_ref_and_pico_tables(work, capsys):
     assert "fall_rate" not in human["metrics"]  # no tracker without simulation
     assert human["metrics"]["ee_error_mm"] > 0.0
 
-    assert main(["eval", "--task", "pico", "-n", "4", "--no-sim", *common]) == 0
+    assert main(["eval", "--task", "pico", "-n", "4", "--no-sim", "--baseline", "none", *common]) == 0
     pico = _json_output(capsys)
     assert pico["metrics"]["kp_error_mm"] > 0.0 and pico["metrics"]["mpjpe_mm"] > 0.0
+    assert pico["baseline"] is None and all(row["baseline"] is None for row in pico["columns"])
 
 
 def test_the_table_prints_and_errors_are_one_line(work, evaluator, capsys):
@@ -164,8 +177,15 @@ def test_the_table_prints_and_errors_are_one_line(work, evaluator, capsys):
     printed = capsys.readouterr().out
     assert "KP Error" in printed and "g-MPJPE" in printed and "real (GT)" in printed
 
-    assert main(["eval", "--model", str(work["run"]), "--data", str(work["dataset"]), "--task", "text"]) == 2
-    assert "needs a text-motion evaluator" in capsys.readouterr().err
+    # Without an evaluator the text task still runs; its evaluator columns are skipped with a note.
+    assert main(["eval", "--model", str(work["run"]), "--data", str(work["dataset"]), "--task", "text", "--split",
+                 "train", "-n", "3", "--steps", "1", "--no-sim"]) == 0
+    printed = capsys.readouterr().out
+    assert "GT MPJPE" in printed and "repeat-last" in printed and "Jerk / real" in printed
+    assert "FID" not in printed.split("note:")[0] and "no text-motion evaluator" in printed
+    assert main(["eval", "--data", str(work["dataset"]), "--task", "pico", "--baseline", "zero", "--model",
+                 str(work["run"])]) == 2
+    assert "--baseline must be one of" in capsys.readouterr().err
     assert main(["eval", "--motions", str(work["root"]), "--data", str(work["dataset"]), "--task", "pico",
                  "--split", "train"]) == 2
     assert "no manifest.json" in capsys.readouterr().err
@@ -203,8 +223,51 @@ def test_pico_proxy_matches_the_pico_plugin(work):
     np.testing.assert_allclose(ours[..., 3:], quaternions, atol=1e-9)
 
 
+def test_repeat_last_baseline_is_evaluated_like_a_motions_folder(work, tmp_path):
+    """The baseline row equals evaluating a folder of repeat-last motions, and its GT MPJPE is the known answer."""
+    from omg_core.data import WindowDataset
+    from omg_core.eval import metrics as M
+    from omg_core.eval.runner import repeat_last_baseline, write_json_atomic
+    from omg_core.motion.io import Motion, save_motion
+
+    config = EvalConfig(task="human_ref", num_samples=3, split="train", steps=1, simulate=False)
+    result = run_eval(config, work["dataset"], model=work["run"], out_dir=tmp_path / "model")
+    dataset = WindowDataset(work["dataset"], split="train", normalize=False)
+    windows = dataset.get_batch([sample.window for sample in result.samples])
+    qpos = windows["qpos"].numpy().astype(np.float64)  # (3, 70, 36)
+    held = repeat_last_baseline(qpos[:, :10], 60)
+    assert held.shape == (3, 60, 36) and np.array_equal(held[:, 17], qpos[:, 9])
+
+    g1 = G1.load()
+    expected = M.mpjpe(g1.fk(held), g1.fk(qpos[:, 10:]))
+    assert result.baseline["mpjpe_mm"] == pytest.approx(expected, rel=1e-6)
+
+    folder = tmp_path / "repeat_last"
+    manifest = json.loads((tmp_path / "model" / "manifest.json").read_text())
+    for sample, motion in zip(manifest["samples"], held):
+        sample["file"] = f"m{sample['index']}.npz"
+        save_motion(folder / sample["file"], Motion(qpos=motion.astype(np.float32), fps=30.0))
+    write_json_atomic(folder / "manifest.json", manifest)
+    again = run_eval(config.model_copy(update={"baseline": "none"}), work["dataset"], motions_dir=folder)
+    assert again.baseline is None
+    for key, value in result.baseline.items():
+        assert again.metrics[key] == pytest.approx(value, rel=1e-5, abs=1e-9), key
+
+
 def test_run_eval_python_api_without_simulation(work):
     result = run_eval(EvalConfig(task="human_ref", num_samples=3, split="train", steps=1, simulate=False),
                       work["dataset"], model=work["run"])
     assert len(result.samples) == 3 and result.metrics["mpjpe_mm"] is not None
     assert set(result.timings) >= {"setup_s", "generate_s", "metrics_s", "total_s"}
+
+
+def test_eval_runs_one_cpu_thread_unless_told(monkeypatch):
+    """Batch-1 sampling on a few shared cores: one intra-op thread is the default on CPU (docs/evaluation.md)."""
+    from omg_core.cli import eval as eval_cli
+
+    calls: list[int] = []
+    monkeypatch.setattr(torch, "set_num_threads", calls.append)
+    eval_cli._eval_threads(None, "cpu")
+    eval_cli._eval_threads(3, "cpu")
+    eval_cli._eval_threads(None, "cuda:0")  # an accelerator: torch's default stays
+    assert calls == [1, 3]

@@ -239,3 +239,68 @@ def test_unsupported_trees_are_rejected() -> None:
     )
     with pytest.raises(RobotModelError, match="root body 'a' needs exactly one free joint"):
         ForwardKinematics.from_mjmodel(fixed_base, ["a"], ["j"])
+
+
+# --------------------------------------------------------------------------- the fast (no-autograd) path
+
+
+def _both_paths(fk: ForwardKinematics, qpos: torch.Tensor) -> tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]:
+    """(positions, rotations) from the in-place no-autograd path and from the differentiable path."""
+    fast = (fk.positions(qpos), *fk.transforms(qpos))
+    tracked = qpos.clone().requires_grad_(True)
+    slow = tuple(t.detach() for t in (fk.positions(tracked), *fk.transforms(tracked)))
+    return fast, slow
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fast_path_equals_the_differentiable_path(motion: np.ndarray, dtype: torch.dtype) -> None:
+    """The no-autograd path (in place, skipped columns, chunked) computes what autograd differentiates."""
+    robot = G1.load()
+    qpos = torch.from_numpy(motion[::3]).to(dtype)
+    fast, slow = _both_paths(robot.kinematics, qpos)
+    tolerance = 1e-14 if dtype == torch.float64 else 2e-6
+    for a, b in zip(fast, slow):
+        assert a.shape == b.shape and a.dtype == b.dtype == dtype
+        assert (a - b).abs().max() < tolerance
+    chunked = ForwardKinematics.from_mjmodel(robot.mj_model, BODY_NAMES, JOINT_NAMES, chunk_size=100)
+    for a, b in zip(_both_paths(chunked, qpos)[0], fast):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_fast_path_on_general_trees(motion: np.ndarray) -> None:
+    """Anchored, oblique and flipped joints, rotated bodies: both paths agree and match MuJoCo."""
+
+    def edit(bodies: dict, joints: dict) -> None:
+        joints["left_knee_joint"].set("pos", "0.01 -0.02 0.03")
+        joints["left_ankle_pitch_joint"].set("axis", "0.3 0.9 0.1")
+        joints["right_shoulder_roll_joint"].set("axis", "-1 0 0")
+        bodies["right_wrist_roll_link"].set("quat", "0.8 0.3 0.1 -0.5")
+        bodies["left_hip_roll_link"].set("quat", "0.97 0 0 0.25")
+
+    model = _edited_model(edit)
+    fk = ForwardKinematics.from_mjmodel(model, BODY_NAMES, JOINT_NAMES, source="edited")
+    qpos = motion[:200].copy()
+    qpos[:, 7:] += np.random.default_rng(2).normal(scale=0.3, size=(200, 29))
+    ref_pos, _ = mujoco_fk(model, qpos)
+    fast, slow = _both_paths(fk, torch.from_numpy(qpos))
+    assert np.abs(fast[0].numpy() - ref_pos).max() < 1e-10
+    for a, b in zip(fast, slow):
+        assert (a - b).abs().max() < 1e-14
+
+
+def test_g1_kernel_count() -> None:
+    """Frame choices keep the G1's FK to few kernels (each costs a pass over the batch).
+
+    Hinge frames are turned about their axes so that parent-to-child rotations are permutations
+    (free) wherever the geometry allows, and frame columns that nothing reads are skipped.
+    Measured: 180 kernels for the 30 body positions (211 before those choices).
+    """
+    fk = G1.load().kinematics
+    qpos = torch.zeros(64, 36, dtype=torch.float64)
+    qpos[:, 3] = 1.0
+    fk(qpos)
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        fk(qpos)
+    ops = ("mul", "add", "add_", "addcmul", "addcmul_", "copy_", "sin", "cos", "index_select", "zero_")
+    kernels = sum(event.count for event in prof.key_averages() if event.key in {f"aten::{op}" for op in ops})
+    assert 100 < kernels <= 185

@@ -843,18 +843,19 @@ def test_testing_module_imports_without_torch():
 # ---------------------------------------------------------------- meta-tests (datasette style)
 
 
-def _offline_contract_configs(tmp_path_factory) -> dict:
+def _offline_contract_configs(tmp_path_factory, g1_moves_dir) -> dict:
     """Configs for built-ins whose default config names hub weights this offline machine does not have."""
     from text_fixtures import TINY_WIDTH, build_tiny_t5, g1_moves_captions
 
-    from conftest import G1_MOVES
     from omg_modalities.text import TextConfig
 
-    tiny_t5 = build_tiny_t5(tmp_path_factory.mktemp("contract-t5"), g1_moves_captions(G1_MOVES))
+    # g1_moves_dir is the conftest fixture: importing `conftest` by name would pick whichever conftest.py
+    # pytest loaded last (plugins_example has its own)
+    tiny_t5 = build_tiny_t5(tmp_path_factory.mktemp("contract-t5"), g1_moves_captions(g1_moves_dir))
     return {"text": TextConfig(encoder=str(tiny_t5), embed_dim=TINY_WIDTH)}
 
 
-def test_every_installed_modality_passes_the_contract(monkeypatch, tmp_path_factory):
+def test_every_installed_modality_passes_the_contract(monkeypatch, tmp_path_factory, g1_moves_dir):
     """Whatever the omg entry-point group provides (the built-ins first of all) loads cleanly and passes check_modality."""
     monkeypatch.delenv(ALLOW_ENV)
     reset_plugins()
@@ -865,7 +866,7 @@ def test_every_installed_modality_passes_the_contract(monkeypatch, tmp_path_fact
     specs = list_modalities()
     if not specs:
         pytest.skip('no modality plugins installed (the "omg" entry-point group is empty)')
-    offline = _offline_contract_configs(tmp_path_factory)
+    offline = _offline_contract_configs(tmp_path_factory, g1_moves_dir)
     failures = []
     for spec in specs.values():
         try:

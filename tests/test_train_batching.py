@@ -115,7 +115,7 @@ def test_history_and_future_become_the_history_condition_and_target(window_batch
 
 def test_frame_tensor_modality_keeps_its_mask_and_missing_one_is_null(window_batch):
     batch = window_batch
-    model = OMGDenoiser("tiny", ["human_ref", "pico"])
+    model = OMGDenoiser("tiny", ["human_ref", "audio"])
     batch = dict(batch)
     human = torch.randn(8, 60, 66)
     mask = torch.rand(8, 60) > 0.3
@@ -123,9 +123,9 @@ def test_frame_tensor_modality_keeps_its_mask_and_missing_one_is_null(window_bat
     conditions, _ = ConditionBuilder(model)(batch, torch.device("cpu"))
     assert torch.equal(conditions["human_ref"].value, human)
     assert torch.equal(conditions["human_ref"].mask, mask)
-    # pico is not in the batch: its null condition (all masked), shaped like a real one
-    assert conditions["pico"].value.shape == (8, 60, 18)
-    assert not conditions["pico"].mask.any()
+    # audio is not in the batch (and cannot be derived from motion): its null condition, shaped like a real one
+    assert conditions["audio"].value.shape == (8, 60, 35)
+    assert not conditions["audio"].mask.any()
 
 
 def test_text_list_is_preprocessed_collated_and_masked(window_batch, tmp_path, g1_moves_dir, monkeypatch):

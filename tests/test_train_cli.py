@@ -103,10 +103,11 @@ def test_errors_are_one_line_messages(tmp_path, capsys, pretrained_run, train_da
         capsys, "--data", str(train_dataset_dir), "--out", str(tmp_path / "x"), "--modalities", "smell"
     )
     assert code == 2 and "smell" in err
-    code = main(["finetune", "--modality", "pico", "--from", str(pretrained_run), "--data", str(train_dataset_dir),
+    # audio cannot be derived from motion (pico can: its G1 proxy devices), so only its null branch would train
+    code = main(["finetune", "--modality", "audio", "--from", str(pretrained_run), "--data", str(train_dataset_dir),
                  "--out", str(tmp_path / "ft"), "--steps", "1", "--batch-size", "4", *FAST])
     err = capsys.readouterr().err
-    assert code == 2 and "training batches have no 'pico'" in err
+    assert code == 2 and "training batches have no 'audio'" in err
 
 
 def test_help_lists_the_options(capsys):

@@ -267,8 +267,8 @@ def test_full_finetune_updates_the_backbone_and_continues_an_existing_modality(t
 
 
 def test_finetune_needs_the_modality_in_the_data(tmp_path, base_run, train_dataset_dir):  # noqa: F811
-    config = tiny_config(train_dataset_dir, finetune={"base": str(base_run), "modality": "pico"})
-    with pytest.raises(ConfigError, match=r"training batches have no 'pico'"):
+    config = tiny_config(train_dataset_dir, finetune={"base": str(base_run), "modality": "audio"})
+    with pytest.raises(ConfigError, match=r"training batches have no 'audio'"):
         Trainer(config, tmp_path / "ft").fit()
     with pytest.raises(CheckpointError, match="--from"):
         prepare_finetune(tmp_path / "nowhere", "pico")

@@ -4,6 +4,7 @@
 
     omg eval --model RUN --data DATASET --task text --evaluator EVAL [--num-samples N] [--seed S] [--out DIR] [--json]
     omg eval --motions DIR --data DATASET --task audio         # a folder of MOTION.npz named by a manifest
+    omg eval --model RUN --data DATASET --task rollout [--rollout-seconds 30] [--no-sim]   # 30 s of replanning
     omg eval train-evaluator --data DATASET --text-encoder ID --out EVAL
 """
 
@@ -38,6 +39,20 @@ def _set_threads(threads: int | None) -> None:
         torch.set_num_threads(threads)
 
 
+def _eval_threads(threads: int | None, device: str) -> None:
+    """``omg eval`` on CPU runs one intra-op thread unless ``--threads`` says otherwise.
+
+    Evaluation samples one window at a time (batch 1, small matrices), where
+    torch's per-op thread hand-off costs more than it saves, and on a few
+    shared cores (a training job beside it) extra threads oversubscribe them:
+    a 32-sample text table took 34 s with 1 thread and 5.4 min with 2 on a
+    2-core host (docs/evaluation.md, "Measured").
+    """
+    if threads is None and str(device).startswith("cpu"):
+        threads = 1
+    _set_threads(threads)
+
+
 def _json_ready(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
@@ -54,19 +69,49 @@ def evaluate(
     data: Annotated[
         Path | None, typer.Option("--data", "-d", help="Dataset directory (omg data build) whose windows are evaluated.")
     ] = None,
-    task: Annotated[str | None, typer.Option("--task", "-t", help="text | audio | human_ref | pico")] = None,
+    task: Annotated[
+        str | None,
+        typer.Option("--task", "-t", help="text | audio | human_ref | pico | rollout (30 s of replanning per window)"),
+    ] = None,
     model: Annotated[str | None, typer.Option("--model", "-m", help="Checkpoint directory or hub id to evaluate.")] = None,
     motions: Annotated[
         Path | None,
         typer.Option("--motions", help="Evaluate this folder of MOTION.npz (with manifest.json) instead of a model."),
     ] = None,
     evaluator: Annotated[
-        Path | None, typer.Option("--evaluator", help="Text-motion evaluator directory (task text).")
+        Path | None,
+        typer.Option(
+            "--evaluator",
+            help="Text-motion evaluator directory (task text; without it FID, Matching, R@K and Diversity are skipped).",
+        ),
     ] = None,
     num_samples: Annotated[
         int | None,
-        typer.Option("--num-samples", "-n", min=2, help="Windows to evaluate (default: the paper's 1024 / 512)."),
+        typer.Option(
+            "--num-samples", "-n", min=2, help="Windows to evaluate (default: the paper's 1024 / 512; rollout 16)."
+        ),
     ] = None,
+    baseline: Annotated[
+        str,
+        typer.Option(
+            "--baseline",
+            help="Baseline row computed by the same code: repeat-last (last history frame held) or none.",
+        ),
+    ] = "repeat-last",
+    rollout_seconds: Annotated[
+        float, typer.Option("--rollout-seconds", min=0.1, help="Task rollout: seconds generated per window.")
+    ] = 30.0,
+    execute_seconds: Annotated[
+        float,
+        typer.Option("--execute-seconds", min=0.01, help="Task rollout: seconds kept of each 2 s plan before replanning."),
+    ] = 0.5,
+    upright_height: Annotated[
+        float, typer.Option("--upright-height", min=0.01, help="Task rollout: upright needs the pelvis this high (m).")
+    ] = 0.45,
+    upright_tilt: Annotated[
+        float,
+        typer.Option("--upright-tilt", min=1.0, max=180.0, help="Task rollout: upright needs torso tilt at most (deg)."),
+    ] = 100.0,
     seed: Annotated[int, typer.Option("--seed", help="Seeds the window sample and the generations.")] = 0,
     split: Annotated[str, typer.Option("--split", help="val | train | all")] = "val",
     steps: Annotated[int, typer.Option("--steps", min=1, help="DDIM steps per generation.")] = 50,
@@ -88,7 +133,9 @@ def evaluate(
     device: Annotated[str, typer.Option("--device", help="Torch device of the model and the evaluator.")] = "cpu",
     threads: Annotated[
         int | None,
-        typer.Option("--threads", min=1, help="Torch CPU threads (small models on a few shared cores: 1 is fastest)."),
+        typer.Option(
+            "--threads", min=1, help="Torch CPU threads (default on CPU: 1, fastest for batch-1 sampling on shared cores)."
+        ),
     ] = None,
     robot: RobotOption = None,
     json_output: JsonOption = False,
@@ -96,9 +143,16 @@ def evaluate(
     """Evaluate a model or a motions folder on one task and print the paper's table for it."""
     if ctx.invoked_subcommand is not None:
         return
-    _set_threads(threads)
+    _eval_threads(threads, device)
     from omg_core.errors import ConfigError
-    from omg_core.eval.runner import TASKS, EvalConfig, run_eval, write_manifest_only
+    from omg_core.eval.rollout import UprightCriteria
+    from omg_core.eval.runner import (
+        BASELINES,
+        TASKS,
+        EvalConfig,
+        run_eval,
+        write_manifest_only,
+    )
 
     if data is None:
         raise ConfigError("omg eval: --data DATASET is required (see `omg eval --help`)")
@@ -106,6 +160,8 @@ def evaluate(
         raise ConfigError(f"omg eval: --task must be one of {', '.join(TASKS)}, got {task!r}")
     if split not in ("val", "train", "all"):
         raise ConfigError(f"omg eval: --split must be val, train or all, got {split!r}")
+    if baseline not in BASELINES:
+        raise ConfigError(f"omg eval: --baseline must be one of {', '.join(BASELINES)}, got {baseline!r}")
     parsed_guidance: float | str | None = guidance
     if guidance is not None:
         try:
@@ -122,6 +178,10 @@ def evaluate(
         simulate=not no_sim,
         tracker=tracker,
         root_assist=root_assist or None,
+        baseline=baseline,  # type: ignore[arg-type]
+        rollout_seconds=rollout_seconds,
+        execute_seconds=execute_seconds,
+        upright=UprightCriteria(pelvis_height_min_m=upright_height, torso_tilt_max_deg=upright_tilt),
     )
     if manifest_only:
         if out is None:

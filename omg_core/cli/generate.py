@@ -1,4 +1,12 @@
-"""``omg generate``: sample G1 motion from a checkpoint and raw modality inputs, write a MOTION.npz."""
+"""``omg generate``: sample G1 motion from a checkpoint and raw modality inputs, write a MOTION.npz and/or a render.
+
+Every installed modality is reachable from the command line: the built-ins
+through their own options (``--text``, ``--audio``, ``--human-ref``,
+``--pico``), any other (a plugin's) as ``--NAME VALUE`` (underscores as
+dashes) or ``--input NAME=VALUE``. Those options cannot be typer parameters
+(plugins are only known at run time), so the command accepts extra options and
+parses them itself against the registry; ``--help`` lists them in its epilog.
+"""
 
 from __future__ import annotations
 
@@ -7,31 +15,146 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from typer.core import TyperCommand
 
 from omg_core.cli.options import JsonOption, RobotOption
 
+# Modalities with a dedicated option above; every other registered modality gets --NAME.
+DEDICATED_OPTIONS = ("text", "audio", "human_ref", "pico")
+
 
 def register(app: typer.Typer) -> None:
-    app.command("generate")(generate)
+    app.command(
+        "generate",
+        cls=_GenerateCommand,
+        context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+    )(generate)
 
 
-def _parse_inputs(pairs: list[str]) -> dict[str, str]:
+def plugin_options(command_options: set[str] | frozenset[str] = frozenset()) -> dict[str, str]:
+    """``{"--flag": modality}`` for every registered modality without a dedicated option.
+
+    A modality whose flag would shadow one of the command's own options
+    (``command_options``) is left out: it stays reachable as ``--input NAME=VALUE``.
+    """
+    from omg_core.plugins import list_modalities
+
+    flags = {}
+    for name in sorted(list_modalities()):
+        flag = "--" + name.replace("_", "-")
+        if name not in DEDICATED_OPTIONS and flag not in command_options:
+            flags[flag] = name
+    return flags
+
+
+def _command_options(command: Any) -> set[str]:
+    return {opt for param in command.params for opt in (*getattr(param, "opts", ()), *getattr(param, "secondary_opts", ()))}
+
+
+_PLUGIN_INPUTS = "omg.generate.plugin_inputs"
+
+
+class _GenerateCommand(TyperCommand):
+    """``generate`` that parses the plugin modality options itself and lists them in its help.
+
+    The checks run in ``parse_args`` (not in the command body), so a misspelt option or a
+    command that would write nothing is a usage error before any model loads, and also
+    when the command is only parsed (``make_context``).
+    """
+
+    def format_help(self, ctx: Any, formatter: Any) -> None:
+        self.epilog = _plugin_epilog(self)  # computed when shown: plugins are known only at run time
+        super().format_help(ctx, formatter)
+
+    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
+        rest = super().parse_args(ctx, args)
+        if not ctx.resilient_parsing:
+            ctx.meta[_PLUGIN_INPUTS] = _parse_plugin_args(ctx, list(ctx.args))
+            if ctx.params.get("out") is None and ctx.params.get("render") is None:
+                ctx.fail("give --out MOTION.npz, --render FILE.gif|.mp4|.png, or both (nothing would be written)")
+        return rest
+
+
+def _plugin_epilog(command: Any) -> str:
+    from omg_core.plugins import modality_provider
+
+    try:
+        flags = plugin_options(_command_options(command))
+    except Exception as exc:  # help must work even when the plugin registry cannot load
+        return f"Plugin modality options unavailable: {exc}"
+    if not flags:
+        return "Plugin modality options: none installed (omg plugins list)."
+    lines = []
+    for flag, name in flags.items():
+        info = modality_provider(name)
+        package = info.package or info.name
+        lines.append(f"{flag} VALUE: modality '{name}' from {package} (same as --input {name}=VALUE)")
+    return "Plugin modality options (from the installed plugins):\n\n" + "\n\n".join(lines)
+
+
+def _parse_plugin_args(ctx: typer.Context, args: list[str]) -> list[tuple[str, str, str]]:
+    """``[(modality, value, how it was given)]`` from the extra arguments ``--NAME VALUE`` / ``--NAME=VALUE``."""
+    flags = plugin_options(_command_options(ctx.command))
+    parsed: list[tuple[str, str, str]] = []
+    index = 0
+    while index < len(args):
+        arg = args[index]
+        flag, sep, value = arg.partition("=")
+        if not arg.startswith("--") or flag == "--":
+            ctx.fail(f"unexpected argument {arg!r} (omg generate takes options only; see --help)")
+        if flag not in flags:
+            available = ", ".join(flags) or "none installed"
+            ctx.fail(f"No such option: {flag}. Plugin modality options: {available} (see omg generate --help)")
+        if not sep:
+            index += 1
+            if index >= len(args):
+                ctx.fail(f"Option '{flag}' requires a VALUE")
+            value = args[index]
+        parsed.append((flags[flag], value, flag))
+        index += 1
+    return parsed
+
+
+def _parse_inputs(pairs: list[str]) -> list[tuple[str, str, str]]:
     from omg_core.errors import ConfigError
 
-    inputs: dict[str, str] = {}
+    inputs: list[tuple[str, str, str]] = []
     for pair in pairs:
         name, sep, value = pair.partition("=")
         name = name.strip()
         if not sep or not name:
             raise ConfigError(f"--input {pair!r}: expected NAME=VALUE, e.g. --input vision=frame.png")
+        inputs.append((name, value, "--input"))
+    return inputs
+
+
+def _raw_inputs(given: list[tuple[str, str, str]]) -> dict[str, Any]:
+    """``{modality: raw input}``: each command-line value through its spec's ``from_cli`` (errors name the option)."""
+    from omg_core.errors import ConfigError, OMGError
+    from omg_core.plugins import get_modality
+
+    inputs: dict[str, Any] = {}
+    where: dict[str, str] = {}
+    for name, value, how in given:
         if name in inputs:
-            raise ConfigError(f"--input: modality {name!r} is given twice")
-        inputs[name] = value
+            raise ConfigError(f"modality {name!r} is given twice ({where[name]} and {how})")
+        spec = get_modality(name)  # unknown names: the registry's message lists the available ones
+        try:
+            inputs[name] = spec.from_cli(value)
+        except OMGError:
+            raise
+        except Exception as exc:
+            raise ConfigError(f"{how} {name}: {type(exc).__name__}: {exc}") from exc
+        where[name] = how
     return inputs
 
 
 def generate(
-    out: Annotated[Path, typer.Option("--out", "-o", help="MOTION.npz to write (qpos, fps, body_pos, meta).")],
+    ctx: typer.Context,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="MOTION.npz to write (qpos, fps, body_pos, meta); optional with --render."),
+    ] = None,
     model: Annotated[
         str | None,
         typer.Option("--model", "-m", help="Checkpoint directory or hub id (default: the model shipped with omg)."),
@@ -87,21 +210,25 @@ def generate(
         Path | None, typer.Option("--onnx", help="Run the denoiser steps in ONNX Runtime from this export.")
     ] = None,
     render: Annotated[
-        Path | None, typer.Option("--render", help="Also draw the motion to this .gif / .mp4 / .png.")
+        Path | None, typer.Option("--render", help="Draw the motion to this .gif / .mp4 / .png (with --out, or instead of it).")
     ] = None,
     robot: RobotOption = None,
     json_output: JsonOption = False,
 ) -> None:
-    """Generate motion with MODEL conditioned on the given inputs and write it to OUT.
+    """Generate motion with MODEL conditioned on the given inputs; write it to OUT and/or draw it to RENDER.
 
     Motion longer than the model's 2 s horizon is generated by replanning from the generated motion.
+    A plugin's modality NAME takes --NAME VALUE (listed below).
     """
     from omg_core.errors import ConfigError
     from omg_core.motion.io import load_motion
     from omg_core.runtime.acceleration import AccelerationConfig, DiTCacheConfig
     from omg_core.runtime.pipeline import OMG
 
-    modality_inputs: dict[str, Any] = _parse_inputs(inputs or [])
+    plugin_given = ctx.meta.get(_PLUGIN_INPUTS)
+    if plugin_given is None:  # invoked without _GenerateCommand's parsing (e.g. registered elsewhere)
+        plugin_given = _parse_plugin_args(ctx, list(ctx.args))
+    modality_inputs: dict[str, Any] = _raw_inputs(_parse_inputs(inputs or []) + plugin_given)
     named = {
         "text": text,
         "audio": None if audio is None else str(audio),
@@ -140,9 +267,9 @@ def generate(
         execute_seconds=execute_seconds,
         **modality_inputs,
     )
-    written = motion.save(out, robot=pipe.robot)
+    written = None if out is None else motion.save(out, robot=pipe.robot)
     summary: dict[str, Any] = {
-        "out": str(written),
+        "out": None if written is None else str(written),
         "frames": motion.num_frames,
         "fps": motion.fps,
         "seconds": motion.duration,
@@ -165,7 +292,7 @@ def generate(
     plans = summary["plans"]
     sampling = sum(plan["sampling_ms"] for plan in plans)
     typer.echo(
-        f"wrote {written}: {motion.num_frames} frames ({motion.duration:.2f} s at {motion.fps:g} FPS), "
+        f"{'generated' if written is None else f'wrote {written}:'} {motion.num_frames} frames ({motion.duration:.2f} s at {motion.fps:g} FPS), "
         f"{len(plans)} plan(s), sampling {sampling:.0f} ms ({summary['acceleration']})"
     )
     conditions = ", ".join(f"{k}={json.dumps(v)}" for k, v in summary["conditions"].items()) or "none"

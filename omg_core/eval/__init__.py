@@ -5,6 +5,7 @@
     from omg_core.eval import metrics                       # g_mpjpe, mpjpe, ee_error, e_vel, e_acc, jerk, ...
     from omg_core.eval import EvalConfig, run_eval
     result = run_eval(EvalConfig(task="text", num_samples=64), "data/g1", model="runs/demo", evaluator="eval/t2m")
+    result = run_eval(EvalConfig(task="rollout"), "data/g1", model="runs/demo")   # 16 windows x 30 s of replanning
 
 Submodules load lazily, so ``omg_core.eval.metrics`` (which ``omg_core.sim``
 uses) stays light: importing it pulls in neither transformers nor the simulator.
@@ -24,10 +25,22 @@ _LAZY = {
     "EvaluatorConfig": "omg_core.eval.evaluator",
     "train_evaluator": "omg_core.eval.evaluator",
     "TASK_COLUMNS": "omg_core.eval.report",
+    "UprightCriteria": "omg_core.eval.rollout",
+    "rollout_metrics": "omg_core.eval.rollout",
 }
-_SUBMODULES = ("metrics", "text_metrics", "audio_metrics", "evaluator", "runner", "report")
+_SUBMODULES = ("metrics", "text_metrics", "audio_metrics", "evaluator", "runner", "report", "rollout", "proxy_devices")
 
-__all__ = ["TASK_COLUMNS", "EvalConfig", "EvalResult", "EvaluatorConfig", "TextMotionEvaluator", "run_eval", "train_evaluator"]
+__all__ = [
+    "TASK_COLUMNS",
+    "EvalConfig",
+    "EvalResult",
+    "EvaluatorConfig",
+    "TextMotionEvaluator",
+    "UprightCriteria",
+    "rollout_metrics",
+    "run_eval",
+    "train_evaluator",
+]
 
 
 def __getattr__(name: str) -> Any:

@@ -6,7 +6,10 @@ mm, speeds in m/s, jerk in m/s³; R@K, Fall and J-Limit are shown in percent
 as the paper does (the JSON keeps fractions). Tracker-executed columns
 compare the executed motion with the generated target; "real" is the same
 column computed on the ground-truth windows (a reference point, where it is
-defined).
+defined); the baseline column (``repeat-last`` by default) is computed by the
+same code as the model's. "GT" columns compare a motion with the window's
+real future over the whole horizon; "Jerk / real" is the motion's jerk over
+the real windows' (1 is the real motion's smoothness).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ class Column:
 
     key: str  # key in EvalResult.metrics / .reference
     label: str
-    better: Literal["lower", "higher"]
+    better: Literal["lower", "higher", "one"]  # "one": closest to 1 is best (a ratio to the real motion)
     percent: bool = False
     unit: str = ""
 
@@ -53,14 +56,20 @@ class Column:
     def header(self, ascii_only: bool = False) -> str:
         """``"E_acc ↓ (mm/frame^2)"``; ``ascii_only`` spells the arrow out (for fonts without it)."""
         unit = "%" if self.percent else self.unit
-        if ascii_only:
-            arrow = "(lower is better)" if self.better == "lower" else "(higher is better)"
-        else:
-            arrow = "↓" if self.better == "lower" else "↑"
+        words = {"lower": "(lower is better)", "higher": "(higher is better)", "one": "(1 is best)"}
+        arrow = words[self.better] if ascii_only else {"lower": "↓", "higher": "↑", "one": "→1"}[self.better]
         return f"{self.label} {arrow}" + (f" ({unit})" if unit else "")
 
 
-_PHYSICAL = [Column("c_slide", "C-Slide", "lower", unit="m/s"), Column("jerk", "Jerk", "lower", unit="m/s^3")]
+_PHYSICAL = [
+    Column("c_slide", "C-Slide", "lower", unit="m/s"),
+    Column("jerk", "Jerk", "lower", unit="m/s^3"),
+    Column("jerk_ratio", "Jerk / real", "one"),
+]
+_GROUND_TRUTH = [
+    Column("mpjpe_mm", "GT MPJPE", "lower", unit="mm"),
+    Column("g_mpjpe_mm", "GT g-MPJPE", "lower", unit="mm"),
+]
 _FAILURES = [
     Column("fall_rate", "Fall", "lower", percent=True),
     Column("j_limit_rate", "J-Limit", "lower", percent=True),
@@ -84,6 +93,7 @@ TASK_COLUMNS: dict[str, list[Column]] = {
         Column("r2", "R@2", "higher", percent=True),
         Column("r3", "R@3", "higher", percent=True),
         Column("diversity", "Diversity", "higher"),
+        *_GROUND_TRUTH,
         *_PHYSICAL,
         *_tracker(),
         *_FAILURES,
@@ -93,6 +103,7 @@ TASK_COLUMNS: dict[str, list[Column]] = {
         Column("fid_k", "FID_k", "lower"),
         Column("fid_g", "FID_g", "lower"),
         Column("pfc", "PFC", "lower"),
+        *_GROUND_TRUTH,
         *_PHYSICAL,
         *_tracker(),
         *_FAILURES,
@@ -118,15 +129,49 @@ TASK_COLUMNS: dict[str, list[Column]] = {
         *_tracker("Target "),
         *_FAILURES,
     ],
+    "rollout": [
+        Column("finite_rate", "Finite", "higher", percent=True),
+        Column("upright_rate", "Upright", "higher", percent=True),
+        Column("min_pelvis_height_m", "Min pelvis height", "higher", unit="m"),
+        Column("max_torso_tilt_deg", "Max torso tilt", "lower", unit="deg"),
+        *_PHYSICAL,
+        Column("target_j_limit_rate", "J-Limit (kinematic)", "lower", percent=True),
+        Column("fall_rate", "Fall (tracker)", "lower", percent=True),
+    ],
 }
-"""The columns of each task's table, in the paper's order (Pico adds the keypoint and EE errors)."""
+"""The columns of each task's table, in the paper's order (Pico adds the keypoint and EE errors; text and audio
+add the ground-truth reconstruction errors; rollout is ours: see :mod:`omg_core.eval.rollout`)."""
+
+TEXT_EVALUATOR_COLUMNS = ("fid", "matching", "r1", "r2", "r3", "diversity")
+
+
+def _skipped_columns(result: EvalResult) -> set[str]:
+    """Columns the run did not compute on purpose (the text task without an evaluator)."""
+    text = result.details.get("text")
+    if result.task == "text" and isinstance(text, dict) and "skipped" in text:
+        return set(TEXT_EVALUATOR_COLUMNS)
+    return set()
+
+
+def _notes(result: EvalResult) -> list[str]:
+    notes = []
+    text = result.details.get("text")
+    if result.task == "text" and isinstance(text, dict) and "skipped" in text:
+        notes.append(text["skipped"])
+    return notes
+
+
+def _baseline_value(result: EvalResult, key: str) -> float | None:
+    return None if result.baseline is None else result.baseline.get(key)
 
 
 def columns_payload(result: EvalResult) -> list[dict[str, Any]]:
     """The task's columns with the model's and the real windows' values (raw) and their display strings."""
     rows = []
+    skipped = _skipped_columns(result)
     for column in TASK_COLUMNS[result.task]:
         model, real = result.metrics.get(column.key), result.reference.get(column.key)
+        baseline = _baseline_value(result, column.key)
         rows.append(
             {
                 "key": column.key,
@@ -134,16 +179,19 @@ def columns_payload(result: EvalResult) -> list[dict[str, Any]]:
                 "better": column.better,
                 "unit": "%" if column.percent else column.unit,
                 "model": model,
+                "baseline": baseline,
                 "real": real,
                 "model_display": column.display(model),
+                "baseline_display": column.display(baseline),
                 "real_display": column.display(real),
+                "skipped": column.key in skipped,
             }
         )
     return rows
 
 
 def print_table(result: EvalResult, console: Console | None = None) -> None:
-    """The task's table (one row per column of the paper's table: model vs real windows)."""
+    """The task's table (one row per column of the paper's table: model, baseline and real windows)."""
     from rich.console import Console
     from rich.table import Table
 
@@ -156,14 +204,21 @@ def print_table(result: EvalResult, console: Console | None = None) -> None:
     )
     table.add_column("metric")
     table.add_column("model", justify="right")
+    if result.baseline is not None:
+        table.add_column(result.config.baseline, justify="right")
     table.add_column("real (GT)", justify="right", style="dim")
+    skipped = _skipped_columns(result)
     for column in TASK_COLUMNS[result.task]:
-        table.add_row(
-            column.header(),
-            column.display(result.metrics.get(column.key)),
-            column.display(result.reference.get(column.key)),
-        )
+        if column.key in skipped:
+            continue
+        cells = [column.header(), column.display(result.metrics.get(column.key))]
+        if result.baseline is not None:
+            cells.append(column.display(result.baseline.get(column.key)))
+        cells.append(column.display(result.reference.get(column.key)))
+        table.add_row(*cells)
     console.print(table)
+    for note in _notes(result):
+        console.print(f"note: {note}")
 
 
 def _atomic_bytes(path: Path, write: Any) -> None:
@@ -184,50 +239,55 @@ def render_plot(result: EvalResult, path: str | os.PathLike) -> Path:
     Uses matplotlib when it is installed, else Pillow.
     """
     path = Path(path)
+    skipped = _skipped_columns(result)
     rows = [
-        (column, result.metrics.get(column.key), result.reference.get(column.key))
+        (column, result.metrics.get(column.key), _baseline_value(result, column.key), result.reference.get(column.key))
         for column in TASK_COLUMNS[result.task]
+        if column.key not in skipped
     ]
     title = f"omg eval: {result.task}, {len(result.samples)} samples"
+    legend = "blue: model, orange: " + (result.config.baseline if result.baseline is not None else "-") + ", grey: real"
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        _atomic_bytes(path, lambda temp: _pillow_plot(rows, title).save(temp, format="PNG"))
+        _atomic_bytes(path, lambda temp: _pillow_plot(rows, f"{title}  ({legend})").save(temp, format="PNG"))
         return path
 
-    figure, axis = plt.subplots(figsize=(9, 0.45 * len(rows) + 1.2))
-    for position, (column, model, real) in enumerate(rows):
-        scale = max((abs(v) for v in (model, real) if v is not None and math.isfinite(v)), default=0.0) or 1.0
-        for offset, value, color in ((-0.18, model, "#3b6fb6"), (0.18, real, "#9a9a9a")):
+    figure, axis = plt.subplots(figsize=(9, 0.6 * len(rows) + 1.2))
+    for position, (column, model, baseline, real) in enumerate(rows):
+        values = (model, baseline, real)
+        scale = max((abs(v) for v in values if v is not None and math.isfinite(v)), default=0.0) or 1.0
+        for offset, value, color in ((-0.26, model, "#3b6fb6"), (0.0, baseline, "#e08a2c"), (0.26, real, "#9a9a9a")):
             if value is not None and math.isfinite(value):
-                axis.barh(position + offset, abs(value) / scale, height=0.34, color=color)
+                axis.barh(position + offset, abs(value) / scale, height=0.24, color=color)
                 axis.text(abs(value) / scale + 0.01, position + offset, column.display(value), va="center", fontsize=7)
-    axis.set_yticks(range(len(rows)), [column.header() for column, _, _ in rows], fontsize=8)
+    axis.set_yticks(range(len(rows)), [row[0].header() for row in rows], fontsize=8)
     axis.invert_yaxis()
     axis.set_xlim(0, 1.3)
     axis.set_xticks([])
-    axis.set_title(title + "  (blue: model, grey: real)")
+    axis.set_title(f"{title}  ({legend})", fontsize=9)
     figure.tight_layout()
     _atomic_bytes(path, lambda temp: figure.savefig(temp, format="png", dpi=120))
     plt.close(figure)
     return path
 
 
-def _pillow_plot(rows: list[tuple[Column, float | None, float | None]], title: str) -> Any:
+def _pillow_plot(rows: list[tuple[Column, float | None, float | None, float | None]], title: str) -> Any:
     from PIL import Image, ImageDraw
 
-    label_width, bar_width, row_height, top = 300, 480, 30, 44
+    label_width, bar_width, row_height, top = 300, 480, 42, 44
     image = Image.new("RGB", (label_width + bar_width + 120, top + row_height * len(rows) + 16), "white")
     draw = ImageDraw.Draw(image)
-    draw.text((10, 12), title + "  (blue: model, grey: real)", fill="black")
-    for position, (column, model, real) in enumerate(rows):
+    draw.text((10, 12), title, fill="black")
+    for position, (column, model, baseline, real) in enumerate(rows):
         y = top + position * row_height
-        draw.text((10, y + 8), column.header(ascii_only=True), fill="black")
-        scale = max((abs(v) for v in (model, real) if v is not None and math.isfinite(v)), default=0.0) or 1.0
-        for offset, value, color in ((2, model, (59, 111, 182)), (15, real, (154, 154, 154))):
+        draw.text((10, y + 14), column.header(ascii_only=True), fill="black")
+        values = (model, baseline, real)
+        scale = max((abs(v) for v in values if v is not None and math.isfinite(v)), default=0.0) or 1.0
+        for offset, value, color in ((2, model, (59, 111, 182)), (15, baseline, (224, 138, 44)), (28, real, (154, 154, 154))):
             if value is None or not math.isfinite(value):
                 continue
             length = max(1, int(bar_width * abs(value) / scale))

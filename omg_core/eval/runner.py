@@ -1,6 +1,7 @@
 """``omg eval``: sample validation windows, generate (or load) motions, and compute the paper's table.
 
-One run evaluates one task (paper app/exp_details, "Evaluation Protocols"):
+One run evaluates one task (paper app/exp_details, "Evaluation Protocols"),
+or, with ``task="rollout"``, long-horizon stability (:mod:`omg_core.eval.rollout`):
 
 1. **Samples.** ``num_samples`` windows (history + future, 10 + 60 frames at
    30 FPS) of the dataset's ``split`` that carry the task's condition, drawn
@@ -12,9 +13,15 @@ One run evaluates one task (paper app/exp_details, "Evaluation Protocols"):
    ``seed + i`` for sample i, conditioned on the window's caption (text), its
    35-D audio features (audio), its world-frame human joints (human_ref), or
    G1-proxy Pico devices of its ground-truth future (pico, see
-   :data:`PICO_PROXY_DEVICES`). Or, with ``motions_dir``, the motions are read
+   :data:`PICO_PROXY_DEVICES`). The rollout task continues it for
+   ``rollout_seconds`` (30 s) with the pipeline's replanning (a new 2 s plan
+   every ``execute_seconds``), conditioned on the window's caption when the
+   model has a text modality. Or, with ``motions_dir``, the motions are read
    from a folder of ``MOTION.npz`` files named by a manifest (a baseline's
-   output), and evaluated by exactly the same code.
+   output), and evaluated by exactly the same code. With ``baseline`` (default
+   ``repeat-last``: the window's last history frame held for the whole
+   future), a baseline's motions are made from each window's history and
+   evaluated by the same code as the model's: the "baseline" row.
 3. **Execution.** Each generated motion is executed by the tracker in MuJoCo
    (:class:`omg_core.sim.Executor`, PD by default) — the paper's
    tracker-executed metrics compare the executed motion with the generated
@@ -22,6 +29,11 @@ One run evaluates one task (paper app/exp_details, "Evaluation Protocols"):
 4. **Metrics.** The task's columns of the paper's table (see
    :data:`omg_core.eval.report.TASK_COLUMNS`), and the same columns for the
    ground-truth windows where they are defined (the "real" reference row).
+   Every task also compares the motions with the window's real future over
+   the whole horizon (``mpjpe_mm``, ``g_mpjpe_mm``, ``ee_error_mm``,
+   ``e_vel_mm``, ``e_acc_mm`` on FK bodies: "GT MPJPE" / "GT g-MPJPE" in the
+   text and audio tables) and reports ``jerk_ratio`` (jerk / the real
+   windows' jerk).
 """
 
 from __future__ import annotations
@@ -42,8 +54,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from omg_core._version import __version__
 from omg_core.errors import ConfigError, MotionFormatError
 from omg_core.eval import metrics as shared
+from omg_core.eval.proxy_devices import G1_PROXY_DEVICE_FRAMES, proxy_device_poses
+from omg_core.eval.rollout import UprightCriteria, rollout_metrics
 
 __all__ = [
+    "BASELINES",
+    "DEFAULT_NUM_SAMPLES",
     "MANIFEST_NAME",
     "PAPER_NUM_SAMPLES",
     "PICO_PROXY_DEVICES",
@@ -54,26 +70,36 @@ __all__ = [
     "load_motions_dir",
     "pico_proxy_keypoints",
     "read_motions_manifest",
+    "repeat_last_baseline",
     "run_eval",
     "select_samples",
     "write_json_atomic",
     "write_manifest_only",
 ]
 
-Task = Literal["text", "audio", "human_ref", "pico"]
-TASKS: tuple[str, ...] = ("text", "audio", "human_ref", "pico")
+Task = Literal["text", "audio", "human_ref", "pico", "rollout"]
+TASKS: tuple[str, ...] = ("text", "audio", "human_ref", "pico", "rollout")
 PAPER_NUM_SAMPLES: dict[str, int] = {"text": 1024, "audio": 512, "human_ref": 512, "pico": 512}
+DEFAULT_NUM_SAMPLES: dict[str, int] = {**PAPER_NUM_SAMPLES, "rollout": 16}  # rollout: ours, 30 s each
 MANIFEST_NAME = "manifest.json"
 RESULTS_NAME = "results.json"
 MOTIONS_DIR = "motions"
 
-PICO_PROXY_DEVICES: dict[str, tuple[str, tuple[float, float, float]]] = {
-    "head": ("torso_link", (0.008, 0.0, 0.375)),
-    "left_hand": ("left_wrist_yaw_link", (0.10, 0.0, 0.0)),
-    "right_hand": ("right_wrist_yaw_link", (0.10, 0.0, 0.0)),
-}
-"""Where the Pico headset and controllers sit on the G1 (link, offset in its frame, m): the definition of
-``docs/modalities/pico.md`` (G1 proxy devices), used both for the pico task's inputs and its keypoint error."""
+PICO_PROXY_DEVICES = G1_PROXY_DEVICE_FRAMES
+"""Where the Pico headset and controllers sit on the G1 (link, offset in its frame, m): defined once in
+:mod:`omg_core.eval.proxy_devices` (``docs/modalities/pico.md``, G1 proxy devices), used both for the pico task's
+inputs and its keypoint error."""
+
+Baseline = Literal["none", "repeat-last"]
+BASELINES: tuple[str, ...] = ("none", "repeat-last")
+
+
+def repeat_last_baseline(history_qpos: np.ndarray, frames: int) -> np.ndarray:
+    """The ``repeat-last`` baseline ``(N, frames, 36)``: each window's last history frame ``(N, L, 36)`` held."""
+    history_qpos = np.asarray(history_qpos, dtype=np.float64)
+    if history_qpos.ndim != 3 or history_qpos.shape[-1] != 36 or history_qpos.shape[1] < 1:
+        raise MotionFormatError(f"repeat-last baseline: expected histories (N, L, 36), got {history_qpos.shape}")
+    return np.repeat(history_qpos[:, -1:], int(frames), axis=1)
 
 
 class EvalConfig(BaseModel):
@@ -95,10 +121,23 @@ class EvalConfig(BaseModel):
     r_precision_batch: int = Field(32, ge=2)
     diversity_pairs: int = Field(300, ge=1)
     music_beats: Literal["beats", "onsets"] = "beats"
+    baseline: Baseline = Field(
+        "repeat-last", description="baseline row evaluated next to the model: repeat-last (the last history frame "
+        "held) or none"
+    )
+    rollout_seconds: float = Field(30.0, gt=0.0, description="rollout task: seconds of motion per window")
+    execute_seconds: float = Field(
+        0.5, gt=0.0, description="rollout task: seconds kept of each 2 s plan before replanning"
+    )
+    upright: UprightCriteria = Field(default_factory=UprightCriteria, description="rollout task: upright thresholds")
 
     @property
     def samples_wanted(self) -> int:
-        return self.num_samples if self.num_samples is not None else PAPER_NUM_SAMPLES[self.task]
+        return self.num_samples if self.num_samples is not None else DEFAULT_NUM_SAMPLES[self.task]
+
+    def frames(self, fps: float, horizon: int) -> int:
+        """Frames per evaluated motion: the window's future, or the rollout's length."""
+        return max(1, round(self.rollout_seconds * fps)) if self.task == "rollout" else horizon
 
 
 @dataclass
@@ -136,6 +175,7 @@ class EvalResult:
     samples: list[EvalSample]
     details: dict[str, Any] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
+    baseline: dict[str, float | None] | None = None  # the baseline row (config.baseline), None for "none"
     model: str | None = None
     data: str | None = None
     motions_dir: str | None = None
@@ -150,6 +190,7 @@ class EvalResult:
             "config": self.config.model_dump(mode="json"),
             "num_samples": len(self.samples),
             "metrics": self.metrics,
+            "baseline": None if self.baseline is None else {"name": self.config.baseline, "metrics": self.baseline},
             "reference": self.reference,
             "details": self.details,
             "timings": self.timings,
@@ -234,6 +275,7 @@ def _condition_name(task: str) -> str:
         "audio": "audio features over the whole future",
         "human_ref": "a human reference over the whole future",
         "pico": "any window",
+        "rollout": "any window",
     }[task]
 
 
@@ -271,22 +313,27 @@ def read_motions_manifest(directory: str | os.PathLike) -> dict[str, Any]:
     return manifest
 
 
-def load_motions_dir(directory: str | os.PathLike, fps: float, frames: int) -> tuple[dict[str, Any], np.ndarray]:
-    """A folder's manifest and its motions ``(N, frames, 36)`` (each file's first ``frames`` frames at ``fps``)."""
+def load_motions_dir(
+    directory: str | os.PathLike, fps: float, frames: int, *, allow_short: bool = False
+) -> tuple[dict[str, Any], np.ndarray]:
+    """A folder's manifest and its motions ``(N, frames, 36)`` (each file's first ``frames`` frames at ``fps``).
+
+    allow_short: a shorter file is a rollout that stopped (went non-finite): NaN after its last frame.
+    """
     from omg_core.motion.io import load_motion
 
     root = Path(directory)
     manifest = read_motions_manifest(root)
-    motions = np.empty((len(manifest["samples"]), frames, 36), dtype=np.float64)
+    motions = np.full((len(manifest["samples"]), frames, 36), np.nan, dtype=np.float64)
     for position, sample in enumerate(manifest["samples"]):
         path = root / sample["file"]
         motion = load_motion(path, fps=fps)
-        if motion.num_frames < frames:
+        if motion.num_frames < frames and not allow_short:
             raise MotionFormatError(
                 f"{path}: {motion.num_frames} frames at {fps:g} FPS, the evaluation needs {frames} "
                 f"(the window's future)"
             )
-        motions[position] = motion.qpos[:frames]
+        motions[position, : min(frames, motion.num_frames)] = motion.qpos[:frames]
     return manifest, motions
 
 
@@ -295,6 +342,8 @@ def _write_motions(root: Path, qpos: np.ndarray, fps: float, samples: Sequence[E
 
     (root / MOTIONS_DIR).mkdir(parents=True, exist_ok=True)
     for sample, motion in zip(samples, qpos):
+        bad = np.flatnonzero(~np.isfinite(motion).all(axis=-1))
+        motion = motion[: int(bad[0])] if bad.size else motion  # a diverged rollout: the frames before it
         sample.file = f"{MOTIONS_DIR}/sample_{sample.index:05d}.npz"
         save_motion(
             root / sample.file,
@@ -322,14 +371,7 @@ def write_json_atomic(path: Path, payload: Any) -> None:
 
 def pico_proxy_keypoints(qpos: np.ndarray, g1: Any) -> np.ndarray:
     """G1-proxy Pico devices ``(T, 3, 7)`` [x, y, z, qw, qx, qy, qz] (head, left, right hand) of qpos ``(T, 36)``."""
-    from omg_core.motion.rotations import quat_rotate
-
-    positions, orientations = g1.fk_full(torch.as_tensor(np.asarray(qpos, dtype=np.float64)))  # (T,30,3), (T,30,4)
-    links = [g1.body_index(link) for link, _ in PICO_PROXY_DEVICES.values()]
-    offsets = torch.tensor([offset for _, offset in PICO_PROXY_DEVICES.values()], dtype=positions.dtype)  # (3, 3)
-    link_pos, link_quat = positions[:, links], orientations[:, links]  # (T, 3, 3), (T, 3, 4)
-    device_pos = link_pos + quat_rotate(link_quat, offsets.expand_as(link_pos))
-    return torch.cat([device_pos, link_quat], dim=-1).numpy()  # (T, 3, 7)
+    return proxy_device_poses(qpos, g1)
 
 
 def _condition_inputs(task: str, dataset: Any, sample: EvalSample, future_qpos: np.ndarray, g1: Any) -> dict[str, Any]:
@@ -340,6 +382,8 @@ def _condition_inputs(task: str, dataset: Any, sample: EvalSample, future_qpos: 
     fps = store.fps
     if task == "text":
         return {"text": sample.text}
+    if task == "rollout":
+        return {"text": sample.text} if sample.text else {}  # only asked for when the model has text
     if task == "audio":
         features = np.asarray(store.clip_array("audio", sample.clip)[first : first + horizon], dtype=np.float32)
         return {"audio": features}  # (H, 35) precomputed features
@@ -421,6 +465,199 @@ def _reconstruction(g1: Any, generated: np.ndarray, truth: np.ndarray) -> dict[s
     }
 
 
+def _ratio(value: float | None, reference: float | None) -> float | None:
+    if value is None or reference is None or not reference > 0:
+        return None
+    return _clean(value / reference)
+
+
+@dataclass
+class _RowContext:
+    """What every row (model, baseline, real) of one evaluation is computed against."""
+
+    g1: Any
+    config: EvalConfig
+    fps: float
+    truth: np.ndarray  # (N, H, 36) the windows' real futures
+    samples: Sequence[EvalSample]
+    report: Callable[[str, int, int], None]
+    simulate_s: float = 0.0
+
+    def execute(self, qpos: np.ndarray, stage: str) -> _Executed:
+        self.report(stage, 0, len(qpos))
+        run = _execute(qpos, self.fps, self.g1, self.config)
+        self.simulate_s += run.wall_s
+        self.report(stage, len(qpos), len(qpos))
+        return run
+
+
+def _window_rows(
+    rows: _RowContext,
+    generated: np.ndarray,
+    baseline: np.ndarray | None,
+    dataset: Any,
+    evaluator: Any,
+) -> tuple[dict[str, float | None], dict[str, float | None] | None, dict[str, float | None], dict[str, Any]]:
+    """The model's, the baseline's and the real windows' columns of a window task (text, audio, human_ref, pico)."""
+    g1, config, fps, truth = rows.g1, rows.config, rows.fps, rows.truth
+    details: dict[str, Any] = {}
+    reference: dict[str, float | None] = {**_physical(g1, truth, fps)}
+    reference["target_j_limit_rate"] = shared.joint_limit_rate(truth, g1.joint_limits)
+    reference["jerk_ratio"] = _ratio(reference["jerk"], reference["jerk"])  # 1: the scale's anchor
+    if config.simulate:
+        run_truth = rows.execute(truth, "simulate real")
+        reference.update(_tracking(g1, run_truth, fps))
+        details["real_fallen"] = run_truth.fallen.tolist()
+
+    text_inputs = None
+    if config.task == "text":
+        if evaluator is None:
+            details["text"] = {"skipped": TEXT_SKIPPED_NOTE}
+        else:
+            captions = [sample.text for sample in rows.samples]
+            text_inputs = (evaluator.encode_text(captions), evaluator.encode_motion(truth, g1=g1))
+            details["text"] = {}
+    music = _music_beats(dataset, rows.samples, config) if config.task == "audio" else None
+
+    def row(motions: np.ndarray, name: str) -> dict[str, float | None]:
+        values: dict[str, float | None] = {**_physical(g1, motions, fps)}
+        values["target_j_limit_rate"] = shared.joint_limit_rate(motions, g1.joint_limits)
+        values["jerk_ratio"] = _ratio(values["jerk"], reference["jerk"])
+        if config.simulate:
+            run = rows.execute(motions, f"simulate {name}")
+            values.update(_tracking(g1, run, fps))
+            details["fallen" if name == "model" else f"{name}_fallen"] = run.fallen.tolist()  # manifest order
+        values.update(_reconstruction(g1, motions, truth))  # vs the real future, over the whole horizon
+        if config.task == "pico":
+            devices = np.stack([pico_proxy_keypoints(q, g1)[..., :3] for q in motions])  # (N, H, 3, 3)
+            devices_true = np.stack([pico_proxy_keypoints(q, g1)[..., :3] for q in truth])
+            values["kp_error_mm"] = _clean(shared.g_mpjpe(devices, devices_true))
+        if text_inputs is not None:
+            text_values, text_reference, text_details = _text_columns(evaluator, motions, *text_inputs, rows, config)
+            values.update(text_values)
+            reference.update(text_reference)
+            details["text"] = text_details
+        if music is not None:
+            audio_values, audio_reference, audio_details = _audio_columns(motions, truth, music, config, g1, fps)
+            values.update(audio_values)
+            reference.update(audio_reference)
+            details["audio"] = audio_details
+        return values
+
+    metrics = row(generated, "model")
+    baseline_metrics = None if baseline is None else row(baseline, "baseline")
+    return metrics, baseline_metrics, reference, details
+
+
+TEXT_SKIPPED_NOTE = (
+    "no text-motion evaluator given (--evaluator DIR): FID, Matching, R@1/2/3 and Diversity are skipped; "
+    "train one with `omg eval train-evaluator --data DATASET --text-encoder ID --out DIR`"
+)
+
+
+def _real_continuations(dataset: Any, samples: Sequence[EvalSample], frames: int) -> list[np.ndarray]:
+    """Each window's real motion after its history, up to ``frames`` frames or the end of its segment."""
+    store = dataset.store
+    _, _, segments = dataset.locate([sample.window for sample in samples])
+    real = []
+    for sample, segment in zip(samples, segments.tolist()):
+        first = sample.start + store.history
+        end = min(int(store.segments[segment, 2]), first + frames)
+        real.append(np.asarray(store.clip_array("qpos", sample.clip)[first:end], dtype=np.float64))
+    return real
+
+
+def _rollout_rows(
+    rows: _RowContext,
+    generated: np.ndarray,
+    baseline: np.ndarray | None,
+    real: list[np.ndarray],
+) -> tuple[dict[str, float | None], dict[str, float | None] | None, dict[str, float | None], dict[str, Any]]:
+    """The rollout task's columns (:mod:`omg_core.eval.rollout`) for the model, the baseline and the real clips."""
+    g1, config, fps = rows.g1, rows.config, rows.fps
+    frames = generated.shape[1]
+    reference, real_details = rollout_metrics(real, g1, fps, config.upright)
+    reference["jerk_ratio"] = _ratio(reference["jerk"], reference["jerk"])
+    details: dict[str, Any] = {
+        "rollout": {
+            "seconds": frames / fps,
+            "execute_seconds": config.execute_seconds,
+            "upright_criteria": config.upright.model_dump(),
+            "real_frames": real_details["frames"],
+        }
+    }
+
+    def row(motions: np.ndarray, name: str, expected: int | None, extra: dict[str, Any]) -> dict[str, float | None]:
+        sequences = [np.asarray(q, dtype=np.float64) for q in motions]
+        values, per_sequence = rollout_metrics(sequences, g1, fps, config.upright, expected_frames=expected)
+        values["jerk_ratio"] = _ratio(values["jerk"], reference["jerk"])
+        if config.simulate:
+            fallen = _fallen_sequences(sequences, rows, f"simulate {name}")
+            values["fall_rate"] = float(np.mean(fallen))
+            per_sequence["fallen"] = fallen
+        extra[name] = per_sequence
+        return values
+
+    per: dict[str, Any] = {}
+    metrics = row(generated, "model", frames, per)
+    baseline_metrics = None if baseline is None else row(baseline, "baseline", frames, per)
+    if config.simulate:
+        real_fallen = _fallen_sequences(real, rows, "simulate real")
+        reference["fall_rate"] = float(np.mean(real_fallen))
+        real_details["fallen"] = real_fallen
+    per["real"] = real_details
+    details["rollout"]["per_sample"] = per
+    return metrics, baseline_metrics, reference, details
+
+
+def _fallen_sequences(sequences: Sequence[np.ndarray], rows: _RowContext, stage: str) -> list[bool]:
+    """Executes each sequence with the tracker; a non-finite one counts as fallen without running."""
+    from omg_core.sim.executor import Executor
+
+    executor = Executor(rows.g1)
+    fallen = []
+    rows.report(stage, 0, len(sequences))
+    begin = time.perf_counter()
+    for position, qpos in enumerate(sequences):
+        if qpos.shape[0] < 2 or not np.isfinite(qpos).all():
+            fallen.append(True)
+        else:
+            result = executor.run(qpos, rows.fps, rows.config.tracker, root_assist=rows.config.root_assist)
+            fallen.append(bool(shared.sequence_fallen(result.qpos, result.config.criteria)))
+        rows.report(stage, position + 1, len(sequences))
+    rows.simulate_s += time.perf_counter() - begin
+    return fallen
+
+
+def _quality_bar(
+    task: str, metrics: dict[str, float | None], baseline: dict[str, float | None] | None
+) -> dict[str, Any]:
+    """The shipped model's quality bar (docs/evaluation.md): beats repeat-last on GT MPJPE, jerk within 2x, stable."""
+    if task == "rollout":
+        return {
+            "all_finite": metrics.get("finite_rate") == 1.0,
+            "all_upright": metrics.get("upright_rate") == 1.0,
+            "jerk_ratio": metrics.get("jerk_ratio"),
+            "jerk_within_2x": _within(metrics.get("jerk_ratio"), 2.0),
+        }
+    model_mpjpe = metrics.get("mpjpe_mm")
+    baseline_mpjpe = None if baseline is None else baseline.get("mpjpe_mm")
+    beats = None if model_mpjpe is None or baseline_mpjpe is None else bool(model_mpjpe < baseline_mpjpe)
+    return {
+        "gt_mpjpe_mm": model_mpjpe,
+        "baseline_gt_mpjpe_mm": baseline_mpjpe,
+        "beats_baseline_gt_mpjpe": beats,
+        "jerk_ratio": metrics.get("jerk_ratio"),
+        "jerk_within_2x": _within(metrics.get("jerk_ratio"), 2.0),
+    }
+
+
+def _within(ratio: float | None, factor: float) -> bool | None:
+    if ratio is None:
+        return None
+    return bool(1.0 / factor <= ratio <= factor)
+
+
 # ----------------------------------------------------------------------------- the run
 
 
@@ -460,14 +697,15 @@ def run_eval(
     dataset = WindowDataset(data, split=config.split, normalize=False)
     store = dataset.store
     fps, history, horizon = store.fps, store.history, store.future
+    frames = config.frames(fps, horizon)
 
     text_evaluator = None
-    if config.task == "text":
+    if config.task == "text" and evaluator is not None:
         text_evaluator = _load_evaluator(evaluator, device)
 
     # 1. samples and their ground truth
     if motions_dir is not None:
-        manifest, generated = load_motions_dir(motions_dir, fps, horizon)
+        manifest, generated = load_motions_dir(motions_dir, fps, frames, allow_short=config.task == "rollout")
         lookup = _window_lookup(dataset)
         samples = []
         for position, entry in enumerate(manifest["samples"]):
@@ -502,53 +740,27 @@ def run_eval(
     truth = truth_all[:, history:]  # (N, H, 36) ground-truth futures
     timings["setup_s"] = time.perf_counter() - begin  # dataset, evaluator, samples
 
-    # 2. motions
+    # 2. motions: the model's (or the folder's) and the baseline's
     if motions_dir is None:
-        generated = _generate(model, config, dataset, samples, truth_all, g1, device, report, timings)
+        generated = _generate(model, config, dataset, samples, truth_all, g1, device, report, timings, frames)
     if out_dir is not None and motions_dir is None:
         _write_motions(
             Path(out_dir), generated, fps, samples, {"omg_eval": {"task": config.task, "model": str(_describe(model))}}
         )
+    baseline = None if config.baseline == "none" else repeat_last_baseline(truth_all[:, :history], frames)
 
-    # 3. execution
-    if config.simulate:
-        report("simulate", 0, len(samples))
-        run_generated = _execute(generated, fps, g1, config)
-        run_truth = _execute(truth, fps, g1, config)
-        timings["simulate_s"] = run_generated.wall_s + run_truth.wall_s
-        report("simulate", len(samples), len(samples))
-
-    # 4. metrics
+    # 3. execution and 4. metrics, by one code path for every set of motions
     start_metrics = time.perf_counter()
-    metrics: dict[str, float | None] = {}
-    reference: dict[str, float | None] = {}
-    details: dict[str, Any] = {"num_samples": len(samples), "fps": fps, "horizon": horizon}
-    metrics.update(_physical(g1, generated, fps))
-    reference.update(_physical(g1, truth, fps))
-    metrics["target_j_limit_rate"] = shared.joint_limit_rate(generated, g1.joint_limits)
-    reference["target_j_limit_rate"] = shared.joint_limit_rate(truth, g1.joint_limits)
-    if config.simulate:
-        metrics.update(_tracking(g1, run_generated, fps))
-        reference.update(_tracking(g1, run_truth, fps))
-        details["fallen"] = run_generated.fallen.tolist()  # per sample, in manifest order
-        details["real_fallen"] = run_truth.fallen.tolist()
-    if config.task in ("human_ref", "pico"):
-        metrics.update(_reconstruction(g1, generated, truth))
-    if config.task == "pico":
-        devices_gen = np.stack([pico_proxy_keypoints(q, g1)[..., :3] for q in generated])  # (N, H, 3, 3)
-        devices_true = np.stack([pico_proxy_keypoints(q, g1)[..., :3] for q in truth])
-        metrics["kp_error_mm"] = _clean(shared.g_mpjpe(devices_gen, devices_true))
-    if config.task == "text":
-        metrics_text, reference_text, text_details = _text_columns(text_evaluator, generated, truth, samples, config, g1)
-        metrics.update(metrics_text)
-        reference.update(reference_text)
-        details["text"] = text_details
-    if config.task == "audio":
-        metrics_audio, reference_audio, audio_details = _audio_columns(dataset, generated, truth, samples, config, g1)
-        metrics.update(metrics_audio)
-        reference.update(reference_audio)
-        details["audio"] = audio_details
-    timings["metrics_s"] = time.perf_counter() - start_metrics
+    rows = _RowContext(g1=g1, config=config, fps=fps, truth=truth, samples=samples, report=report)
+    if config.task == "rollout":
+        real = _real_continuations(dataset, samples, frames)
+        metrics, baseline_metrics, reference, details = _rollout_rows(rows, generated, baseline, real)
+    else:
+        metrics, baseline_metrics, reference, details = _window_rows(rows, generated, baseline, dataset, text_evaluator)
+    details = {"num_samples": len(samples), "fps": fps, "horizon": horizon, "frames": frames, **details}
+    details["quality_bar"] = _quality_bar(config.task, metrics, baseline_metrics)
+    timings["simulate_s"] = rows.simulate_s
+    timings["metrics_s"] = time.perf_counter() - start_metrics - rows.simulate_s
     timings["total_s"] = time.perf_counter() - begin
 
     result = EvalResult(
@@ -559,6 +771,7 @@ def run_eval(
         samples=samples,
         details=details,
         timings=timings,
+        baseline=baseline_metrics,
         model=None if model is None else str(_describe(model)),
         data=str(data),
         motions_dir=None if motions_dir is None else str(motions_dir),
@@ -587,11 +800,6 @@ def _describe(model: Any) -> str:
 def _load_evaluator(evaluator: Any, device: str) -> Any:
     from omg_core.eval.evaluator import TextMotionEvaluator
 
-    if evaluator is None:
-        raise ConfigError(
-            "task 'text' needs a text-motion evaluator (--evaluator DIR); train one with "
-            "`omg eval train-evaluator --data DATASET --text-encoder ID --out DIR`"
-        )
     if isinstance(evaluator, TextMotionEvaluator):
         return evaluator
     return TextMotionEvaluator.from_pretrained(evaluator, device=device)
@@ -607,61 +815,64 @@ def _generate(
     device: str,
     report: Callable[[str, int, int], None],
     timings: dict[str, float],
+    frames: int,
 ) -> np.ndarray:
+    """The model's motions ``(N, frames, 36)``; a rollout that went non-finite is NaN after its last plan."""
     from omg_core.runtime import OMG
 
     begin = time.perf_counter()
     pipe = model if isinstance(model, OMG) else OMG.from_pretrained(model, device=device, robot=g1)
     timings["load_model_s"] = time.perf_counter() - begin
     store = dataset.store
-    history, horizon, fps = store.history, store.future, store.fps
+    history, fps = store.history, store.fps
     if pipe.history_len != history or abs(pipe.fps - fps) > 1e-6:
         raise ConfigError(
             f"the model plans from {pipe.history_len} history frames at {pipe.fps:g} FPS, the dataset's windows have "
             f"{history} at {fps:g} FPS"
         )
-    if config.task not in pipe.modalities:
+    rollout = config.task == "rollout"
+    if not rollout and config.task not in pipe.modalities:
         raise ConfigError(f"task {config.task!r}: the model has no {config.task!r} modality (it has: {pipe.modalities})")
-    generated = np.empty((len(samples), horizon, 36), dtype=np.float64)
+    conditioned = not rollout or "text" in pipe.modalities  # a rollout follows the caption when it can
+    generated = np.full((len(samples), frames, 36), np.nan, dtype=np.float64)
     begin = time.perf_counter()
     for position, sample in enumerate(samples):
         report("generate", position, len(samples))
-        inputs = _condition_inputs(config.task, dataset, sample, truth_all[position, history:], g1)
+        inputs = _condition_inputs(config.task, dataset, sample, truth_all[position, history:], g1) if conditioned else {}
         motion = pipe.generate(
             history=truth_all[position, :history],
-            seconds=horizon / fps,
+            seconds=frames / fps,
             seed=config.seed + sample.index,
             steps=config.steps,
-            guidance=config.guidance,
+            guidance=config.guidance if inputs else None,
+            execute_seconds=config.execute_seconds if rollout else None,
             **inputs,
         )
-        if motion.num_frames < horizon:
-            raise MotionFormatError(f"sample {sample.index}: the model returned {motion.num_frames} < {horizon} frames")
-        generated[position] = motion.qpos[:horizon]
+        if motion.num_frames < frames and not rollout:
+            raise MotionFormatError(f"sample {sample.index}: the model returned {motion.num_frames} < {frames} frames")
+        generated[position, : motion.num_frames] = motion.qpos[:frames]  # a diverged rollout stops early: NaN after
     report("generate", len(samples), len(samples))
     timings["generate_s"] = time.perf_counter() - begin
+    if rollout:
+        timings["plans"] = float(len(samples) * math.ceil(frames / max(1, round(config.execute_seconds * fps))))
     return generated
 
 
 def _text_columns(
     evaluator: Any,
-    generated: np.ndarray,
-    truth: np.ndarray,
-    samples: Sequence[EvalSample],
+    motions: np.ndarray,
+    text_emb: np.ndarray,
+    real_emb: np.ndarray,
+    rows: _RowContext,
     config: EvalConfig,
-    g1: Any,
 ) -> tuple[dict[str, float | None], dict[str, float | None], dict[str, Any]]:
     from omg_core.eval.text_metrics import text_metrics
 
-    captions = [sample.text for sample in samples]
-    gen_emb = evaluator.encode_motion(generated, g1=g1)
-    real_emb = evaluator.encode_motion(truth, g1=g1)
-    text_emb = evaluator.encode_text(captions)
     result = text_metrics(
-        gen_emb,
+        evaluator.encode_motion(motions, g1=rows.g1),
         text_emb,
         real_emb,
-        groups=[sample.source for sample in samples],
+        groups=[sample.source for sample in rows.samples],
         batch_size=config.r_precision_batch,
         diversity_pairs=config.diversity_pairs,
         seed=config.seed,
@@ -690,15 +901,9 @@ def _text_columns(
     return metrics, reference, details
 
 
-def _audio_columns(
-    dataset: Any,
-    generated: np.ndarray,
-    truth: np.ndarray,
-    samples: Sequence[EvalSample],
-    config: EvalConfig,
-    g1: Any,
-) -> tuple[dict[str, float | None], dict[str, float | None], dict[str, Any]]:
-    from omg_core.eval.audio_metrics import audio_metrics, music_beats
+def _music_beats(dataset: Any, samples: Sequence[EvalSample], config: EvalConfig) -> list[np.ndarray]:
+    """Each window's music beats (s from the window's first future frame), tracked over its clip's whole audio."""
+    from omg_core.eval.audio_metrics import music_beats
 
     store = dataset.store
     fps, history, horizon = store.fps, store.history, store.future
@@ -716,7 +921,20 @@ def _audio_columns(
         window_start = (sample.start + history) / fps
         beats = clip_beats[sample.clip] - window_start
         music.append(beats[(beats >= 0) & (beats < horizon / fps)])
-    result = audio_metrics(generated, truth, music, fps=fps, g1=g1)
+    return music
+
+
+def _audio_columns(
+    motions: np.ndarray,
+    truth: np.ndarray,
+    music: list[np.ndarray],
+    config: EvalConfig,
+    g1: Any,
+    fps: float,
+) -> tuple[dict[str, float | None], dict[str, float | None], dict[str, Any]]:
+    from omg_core.eval.audio_metrics import audio_metrics
+
+    result = audio_metrics(motions, truth, music, fps=fps, g1=g1)
     metrics = {
         "beat_align": _clean(result.beat_align),
         "fid_k": _clean(result.fid_k),

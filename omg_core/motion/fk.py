@@ -12,17 +12,26 @@ How it is computed (and why it is fast):
   Then ``F_b = F_parent · G_b · Rz(θ_b)`` with a constant 3×3 ``G_b``, and a
   z-rotation only mixes two columns: ``F_b[:, 0] = cos θ · M0 + sin θ · M1``,
   ``F_b[:, 1] = cos θ · M1 − sin θ · M0``, ``F_b[:, 2] = M2`` (``M = F_parent G_b``).
-- ``Q_b`` is chosen so that ``G_b`` is a permutation whenever the geometry
-  allows it (always, for coordinate-axis joints without a fixed rotation
-  between them), so ``M``'s columns are the parent's columns themselves, not
-  copies. Constant matrices are applied as scalar-weighted sums that skip exact
-  zeros. A body then costs four fused kernels for its rotation and at most
-  three for its position, each over a contiguous ``(3, N)`` tensor.
+- ``Q_b`` is free up to turns about the hinge axis, and those turns are chosen
+  (at construction, by counting kernels) to make ``G_b`` sparse: a turn of the
+  child's frame mixes ``G_b``'s first two columns, a turn ``ψ`` of the stored
+  parent frame its first two rows. The latter is paid for by adding the constant
+  ``ψ`` to the parent's joint angle before sin/cos (``F_p Rz(θ) Rz(ψ) =
+  F_p Rz(θ + ψ)``), so each body turns its own frame for its children. With
+  both, ``G_b`` is a permutation wherever the joint axes meet at right angles
+  (every G1 joint but the shoulder pitch, whose axis is tilted) and a rotation
+  about x elsewhere, so ``M``'s columns are mostly the parent's columns
+  themselves, not copies. Constant matrices are applied as scalar-weighted sums
+  that skip exact zeros. A body then costs four fused kernels for its rotation
+  and at most three for its position, each over a contiguous ``(3, N)`` tensor.
+- Frame columns that nothing reads are not computed: leaves' frames (unless
+  orientations are requested), and e.g. a wrist's second-to-last frame, whose
+  only reader is its leaf child's offset, needs one column (two kernels, not
+  four). The G1's 30 positions take ~180 kernels in all.
 - Tensors are component-major with the batch last, so every kernel streams
   over contiguous memory, and the per-kernel working set stays cache-sized.
   The Python loop runs over the tree's bodies (29 for the G1); each step is
   vectorized over the whole batch (chunked on CPU for very large batches).
-- Leaf bodies' frames are skipped unless orientations are requested.
 - Without autograd (the common inference case) every kernel writes into
   preallocated memory: the outputs, or a workspace of a few frames whose slots
   are recycled as soon as no live frame refers to them (a schedule fixed at
@@ -35,6 +44,7 @@ differentiable with respect to ``qpos``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,6 +81,7 @@ class _BodyPlan:
         _Terms, _Terms, _Terms
     ]  # M = F_parent · G as weighted sums of parent columns
     flip: float  # +1, or -1 when the frame's z axis is the negated hinge axis (angle sign flips)
+    angle_offset: float  # added to the joint angle before sin/cos (0 = none): the frame turn about z
     offset_terms: (
         _Terms  # x_b - x_parent (at θ = 0) as a weighted sum of parent columns
     )
@@ -92,6 +103,8 @@ class _Step:
 
     parent_refs: _ColumnRefs  # the parent's frame columns
     own: int  # slot receiving this body's new frame columns, -1 = none computed
+    # Which of them are computed (the others are never read).
+    own_cols: tuple[bool, bool, bool]
     frame_refs: _ColumnRefs | None  # this body's frame columns (None = not needed)
     write_rotation: bool  # the body's world rotation is an output
 
@@ -148,13 +161,60 @@ def _terms(column: np.ndarray) -> _Terms:
     return tuple((k, float(column[k])) for k in range(3) if column[k] != 0.0)
 
 
-def _is_signed_permutation(mat: np.ndarray) -> bool:
-    nonzero = mat != 0.0
-    return bool(
-        np.all(np.isin(np.abs(mat[nonzero]), (1.0,)))
-        and np.all(nonzero.sum(0) == 1)
-        and np.all(nonzero.sum(1) == 1)
+# Constants closer than this to 0 or ±1 are taken as exact (rounding of the frame choice, not geometry).
+_SNAP = 1e-14
+
+
+def _snap(mat: np.ndarray) -> np.ndarray:
+    out = np.where(np.abs(mat) < _SNAP, 0.0, mat)
+    return np.where(np.abs(np.abs(out) - 1.0) < _SNAP, np.sign(out), out)
+
+
+def _rot_z(cos: float, sin: float) -> np.ndarray:
+    return np.array([[cos, -sin, 0.0], [sin, cos, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _mixing_cost(g: np.ndarray) -> int:
+    """Kernels that M = F_parent · G costs: none for a column equal to a parent column, else one per term."""
+    return sum(
+        0 if _is_unit(terms) else len(terms)
+        for terms in (_terms(g[:, k]) for k in range(3))
     )
+
+
+def _unit_xy(x: float, y: float) -> tuple[float, float] | None:
+    r = math.hypot(x, y)
+    return None if r < _SNAP else (x / r, y / r)
+
+
+def _hinge_mixing(
+    n: np.ndarray, anchored: bool
+) -> tuple[np.ndarray, float, tuple[float, float]]:
+    """Flip and turn of a hinge's frame: ``(G, flip, (cos φ, sin φ))`` with ``G = N · diag(1, f, f) · Rz(φ)``.
+
+    ``N = Q_parentᵀ R_body A`` with ``A`` the axis frame. The flip makes G's z column point
+    upwards (a unit column stays +1, free); φ, a turn of the frame about the hinge axis, is chosen
+    from a few candidates to make G as sparse as possible: zeroing G[2, 0] makes G a rotation
+    about x (two dense columns) when the parent's frame was turned to suit it, and a permutation
+    when the axes meet at right angles. An anchored hinge keeps φ ∈ {0, π} (its anchor stays put).
+    """
+    flip = (
+        -1.0
+        if n[2, 2] < -_SNAP or (abs(n[2, 2]) <= _SNAP and n[:, 2].sum() < 0)
+        else 1.0
+    )
+    n_f = n @ np.diag([1.0, flip, flip])
+    bases = [(1.0, 0.0)]  # ties keep the plain frame (no angle offset)
+    if not anchored:
+        for cs in (_unit_xy(n_f[2, 1], -n_f[2, 0]), _unit_xy(n_f[0, 0], -n_f[1, 0])):
+            if cs is not None:
+                bases.append(cs)
+    candidates = [cs for c, s in bases for cs in ((c, s), (-c, -s))]
+    scored = [
+        (_mixing_cost(_snap(n_f @ _rot_z(*cs))), k) for k, cs in enumerate(candidates)
+    ]
+    turn = candidates[min(scored)[1]]
+    return _snap(n_f @ _rot_z(*turn)), flip, turn
 
 
 def _combine(cols: Sequence[Tensor], terms: _Terms) -> Tensor:
@@ -302,37 +362,87 @@ class ForwardKinematics:
         consecutive = bool(cols) and cols == list(range(cols[0], cols[-1] + 1))
         self._joint_slice = slice(cols[0], cols[-1] + 1) if consecutive else None
 
+        children: list[list[int]] = [[] for _ in range(num_tree)]
+        for i, p in enumerate(parent):
+            if p >= 0:
+                children[p].append(i)
+        rot_bodies = [_quat_to_matrix_np(q) for q in body_quat]
+        axes = [
+            np.asarray(a, dtype=np.float64) / (np.linalg.norm(a) or 1.0)
+            for a in joint_axis
+        ]
+        anchored = [
+            tree_joint[i] >= 0 and bool(np.any(np.asarray(joint_pos[i]) != 0.0))
+            for i in range(num_tree)
+        ]
+
+        def mixing(
+            q_parent: np.ndarray, i: int
+        ) -> tuple[np.ndarray, float, tuple[float, float]]:
+            return _hinge_mixing(
+                q_parent.T @ rot_bodies[i] @ _axis_frame(axes[i]), anchored[i]
+            )
+
+        def offset_in(q_parent: np.ndarray, i: int) -> np.ndarray:
+            offset = q_parent.T @ np.asarray(body_pos[i], dtype=np.float64)
+            return np.where(np.abs(offset) < 1e-15, 0.0, offset)
+
+        def children_cost(q_body: np.ndarray, kids: list[int]) -> int:
+            """Kernels the children cost under the frame ``q_body``, with the frame columns they read."""
+            kernels, read = 0, set()
+            for c in kids:
+                offset_terms = _terms(offset_in(q_body, c))
+                kernels += max(1, len(offset_terms))
+                read.update(k for k, _ in offset_terms)
+                if has_child[c] or anchored[c]:
+                    g = mixing(q_body, c)[0]
+                    kernels += _mixing_cost(g)
+                    read.update(int(k) for k in np.flatnonzero(g.any(axis=1)))
+            return kernels + 2 * len(read - {2})  # a column beyond z: two kernels
+
         plans: list[_BodyPlan] = []
         joint_frames: list[np.ndarray] = []  # Q_b per tree body
         for i in range(num_tree):
             q_parent = np.eye(3) if parent[i] < 0 else joint_frames[parent[i]]
-            rot_body = _quat_to_matrix_np(body_quat[i])
-            offset = q_parent.T @ np.asarray(
-                body_pos[i], dtype=np.float64
-            )  # in the parent's joint frame
-            flip = 1.0
+            offset = offset_in(q_parent, i)  # in the parent's joint frame
+            flip, angle_offset = 1.0, 0.0
             anchor_xy = (0.0, 0.0)
             joint = -1
             if tree_joint[i] < 0:
                 # Welded: pick Q_b = R_bodyᵀ Q_parent so that F_b = F_parent (G = I, no work).
-                q_body = rot_body.T @ q_parent
+                q_body = rot_bodies[i].T @ q_parent
                 frame_g = np.eye(3)
             else:
                 joint = joint_row[int(tree_joint[i])]
-                axis = np.asarray(joint_axis[i], dtype=np.float64)
-                axis = axis / np.linalg.norm(axis)
-                q_body = _axis_frame(axis)
-                frame_g = q_parent.T @ rot_body @ q_body
-                if _is_signed_permutation(frame_g):
-                    # Make G's z column +1 (flip the axis and the angle: R(a, θ) = R(-a, -θ)),
-                    # then, if both x and y columns are negative, turn the frame by 180° about z.
-                    if frame_g[:, 2].sum() < 0:
-                        q_body = q_body @ np.diag([1.0, -1.0, -1.0])
-                        flip = -1.0
-                        frame_g = q_parent.T @ rot_body @ q_body
-                    if frame_g[:, 0].sum() < 0 and frame_g[:, 1].sum() < 0:
-                        q_body = q_body @ np.diag([-1.0, -1.0, 1.0])
-                        frame_g = q_parent.T @ rot_body @ q_body
+                frame_g, flip, (cos_phi, sin_phi) = mixing(q_parent, i)
+                axis_frame = _axis_frame(axes[i]) @ np.diag([1.0, flip, flip])
+                # The stored frame Q_b = A Rz(ψ) may turn further about the axis (by ψ - φ, added to
+                # the angle) to make the children's G sparse; with children welded or anchored it stays.
+                turns = [(cos_phi, sin_phi)]
+                if (
+                    not anchored[i]
+                    and children[i]
+                    and all(tree_joint[c] >= 0 for c in children[i])
+                ):
+                    for c in children[i]:
+                        # The child's axis in this frame.
+                        g = axis_frame.T @ rot_bodies[c] @ axes[c]
+                        for cs in (_unit_xy(g[1], -g[0]), _unit_xy(g[0], g[1])):
+                            if cs is not None:
+                                turns += [cs, (-cs[0], -cs[1])]
+
+                costs = [
+                    children_cost(_snap(axis_frame @ _rot_z(*turn)), children[i])
+                    for turn in turns
+                ]
+                # The cheapest turn; ties keep ψ = φ (no angle offset).
+                cos_psi, sin_psi = turns[costs.index(min(costs))]
+                q_body = _snap(axis_frame @ _rot_z(cos_psi, sin_psi))
+                offset_angle = math.atan2(sin_psi, cos_psi) - math.atan2(
+                    sin_phi, cos_phi
+                )
+                offset_angle = math.remainder(offset_angle, 2.0 * math.pi)
+                angle_offset = flip * offset_angle if abs(offset_angle) > 1e-15 else 0.0
                 anchor = q_body.T @ np.asarray(joint_pos[i], dtype=np.float64)
                 anchor_xy = (float(anchor[0]), float(anchor[1]))
             joint_frames.append(q_body)
@@ -346,6 +456,7 @@ class ForwardKinematics:
                         _terms(frame_g[:, 2]),
                     ),
                     flip=flip,
+                    angle_offset=angle_offset,
                     offset_terms=_terms(offset),
                     anchor_xy=anchor_xy,
                     # R_b = F_b Q_bᵀ: column c of R_b = Σ_j Q_b[c, j] F_b[:, j].
@@ -373,6 +484,14 @@ class ForwardKinematics:
             body: slot for slot, body in enumerate(self._output_index)
         }  # first slot per body
         self._needs_negated = any(p.flip < 0 for p in plans)
+        # Joint-angle rows turned by a constant before sin/cos: (row, offset), and all rows as a column.
+        self._angle_offsets = tuple(
+            (p.joint, p.angle_offset) for p in plans if p.angle_offset != 0.0
+        )
+        offsets = np.zeros((len(cols), 1))
+        for row, value in self._angle_offsets:
+            offsets[row, 0] = value
+        self._angle_offset_column = offsets  # (J, 1)
         self._tree_names: tuple[str, ...] = ()
         self._root_table_cache: dict[
             tuple[torch.device, torch.dtype], tuple[Tensor, ...]
@@ -421,11 +540,12 @@ class ForwardKinematics:
                 if refcount[slot] == 0:
                     free.append(slot)
 
+        needed = self._needed_columns(want_rotations)
         for i, plan in enumerate(self._plans):
             parent_refs = root_refs if plan.parent < 0 else refs[plan.parent]
             assert parent_refs is not None
             is_output = i in self._output_set
-            need_frame = self._has_child[i] or (want_rotations and is_output)
+            need_frame = bool(needed[i])
             own = -1
             frame_refs: _ColumnRefs | None = None
             if plan.joint < 0:
@@ -445,6 +565,11 @@ class ForwardKinematics:
                 _Step(
                     parent_refs=parent_refs,
                     own=own,
+                    own_cols=(
+                        0 in needed[i],
+                        1 in needed[i],
+                        2 in needed[i] and not _is_unit(plan.frame_terms[2]),
+                    ),
                     frame_refs=frame_refs,
                     write_rotation=want_rotations and is_output,
                 )
@@ -459,6 +584,33 @@ class ForwardKinematics:
                 release(frame_refs)
                 refs[i] = None
         return _Schedule(steps=tuple(steps), num_slots=num_slots, scratch=scratch)
+
+    def _needed_columns(self, want_rotations: bool) -> list[set[int]]:
+        """Per tree body: the columns of its frame that anything reads (children, rotation outputs).
+
+        A frame column that nothing reads is not computed: a chain's last frame often feeds only
+        its leaf child's offset, which may need a single column.
+        """
+        needed: list[set[int]] = [set() for _ in self._plans]
+        for i in reversed(range(len(self._plans))):
+            plan = self._plans[i]
+            if want_rotations and i in self._output_set:
+                needed[i] = {0, 1, 2}
+            if plan.parent < 0:
+                continue
+            into = needed[plan.parent]
+            into.update(k for k, _ in plan.offset_terms)
+            if plan.joint < 0:
+                into.update(needed[i])  # a welded body's frame is its parent's
+                continue
+            m_cols = set()
+            if needed[i] & {0, 1} or plan.anchor_xy != (0.0, 0.0):
+                m_cols |= {0, 1}
+            if 2 in needed[i]:
+                m_cols.add(2)
+            for m in m_cols:
+                into.update(k for k, _ in plan.frame_terms[m])
+        return needed
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -688,9 +840,11 @@ class ForwardKinematics:
                 qpos_t.copy_(flat[lo:hi].transpose(0, 1))  # (N, Q) -> (Q, C)
             cos_t, sin_t = trig_ws[0, :, :width], trig_ws[1, :, :width]
             if joint_cols is None:
-                theta = qpos_t[self._joint_slice]  # (J, C)
+                theta = qpos_t[self._joint_slice]  # (J, C), a view of our own copy
             else:
                 theta = torch.index_select(qpos_t, 0, joint_cols)
+            for row, value in self._angle_offsets:  # frame turns (see the class notes)
+                theta[row].add_(value)
             torch.cos(theta, out=cos_t)
             torch.sin(theta, out=sin_t)
             cos_rows, sin_rows = cos_t.unbind(0), sin_t.unbind(0)
@@ -732,7 +886,8 @@ class ForwardKinematics:
                     pos.copy_(p_pos)
                 positions.append(pos)
                 anchored = plan.anchor_xy != (0.0, 0.0)
-                if plan.joint >= 0 and (step.own >= 0 or anchored):
+                own_cols = step.own_cols
+                if plan.joint >= 0 and (own_cols[0] or own_cols[1] or anchored):
                     # M = F_parent · G: parent columns as they are, or weighted sums in the workspace.
                     m_cols = []
                     for k, terms in enumerate(plan.frame_terms[:2]):
@@ -750,14 +905,20 @@ class ForwardKinematics:
                         shift_x = omc * ax + s * (plan.flip * ay)
                         shift_y = omc * ay - s * (plan.flip * ax)
                         pos.addcmul_(m0, shift_x).addcmul_(m1, shift_y)
-                    if step.own >= 0:
-                        # F_b = M · Rz(±θ): mix the first two columns, keep the third.
+                    if own_cols[0] or own_cols[1]:
+                        # F_b = M · Rz(±θ): mix the first two columns (those read later).
                         own = cols[step.own]
-                        torch.mul(m0, c, out=own[0]).addcmul_(m1, s, value=plan.flip)
-                        torch.mul(m1, c, out=own[1]).addcmul_(m0, s, value=-plan.flip)
-                        m2_terms = plan.frame_terms[2]
-                        if not _is_unit(m2_terms):
-                            _combine_into(own[2], p_cols, m2_terms)
+                        if own_cols[0]:
+                            torch.mul(m0, c, out=own[0]).addcmul_(
+                                m1, s, value=plan.flip
+                            )
+                        if own_cols[1]:
+                            torch.mul(m1, c, out=own[1]).addcmul_(
+                                m0, s, value=-plan.flip
+                            )
+                # The third column is M's (kept as the parent's column when unit).
+                if own_cols[2]:
+                    _combine_into(cols[step.own][2], p_cols, plan.frame_terms[2])
                 if step.write_rotation:
                     assert (
                         chunk_rot is not None
@@ -859,6 +1020,8 @@ class ForwardKinematics:
             theta = qpos_t[self._joint_slice]  # (J, N)
         else:
             theta = qpos_t.index_select(0, self._joint_cols.to(flat.device))
+        if self._angle_offsets:
+            theta = theta + torch.from_numpy(self._angle_offset_column).to(theta)
         sin_t = theta.sin()
         cos_rows = theta.cos().unbind(0)
         sin_rows = sin_t.unbind(0)

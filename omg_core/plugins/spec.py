@@ -13,7 +13,12 @@ modality has to provide:
   absent modality feeds (:meth:`~ModalitySpec.null_condition`);
 * which trainable modules turn a Condition into what the backbone consumes
   (:meth:`~ModalitySpec.build_encoder`, :meth:`~ModalitySpec.build_adapter`,
-  combined by :class:`ModalityModule`).
+  combined by :class:`ModalityModule`);
+* optionally, how the modality is derived from the motion itself when a
+  dataset lacks it (:meth:`~ModalitySpec.from_motion` on a :class:`MotionWindow`:
+  a proxy such as VR keypoints or waypoints, so ``omg finetune --modality NAME``
+  trains on real targets from plain G1 motion), and how a command-line value
+  becomes a raw input (:meth:`~ModalitySpec.from_cli`).
 
 ``omg_core.testing.check_modality`` runs the whole contract against a spec.
 """
@@ -26,6 +31,7 @@ import re
 import typing
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
@@ -43,6 +49,9 @@ __all__ = [
     "ModalityConfig",
     "ModalityModule",
     "ModalitySpec",
+    "MotionWindow",
+    "derives_from_motion",
+    "validate_derived_condition",
     "validate_modality_name",
     "validate_modality_spec",
 ]
@@ -101,6 +110,56 @@ class ModalityConfig(BaseModel):
         if not (math.isfinite(value) and value >= 0.0):
             raise ValueError(f"guidance_scale must be finite and >= 0, got {value}")
         return value
+
+
+@dataclass(frozen=True)
+class MotionWindow:
+    """The motion of a batch of training windows, handed to :meth:`ModalitySpec.from_motion`.
+
+    qpos:        [B,L+H,36] float32 world-frame G1 qpos (wxyz), the L history frames then the H future frames.
+    anchor_qpos: [B,36] the anchor, i.e. the last history frame (``qpos[:, L-1]``): the canonical frame
+                 the model's features (and frame-aligned conditions) are expressed in.
+    history_len: L (10 by default); ``horizon`` H is the rest.
+    fps:         motion frame rate (30).
+    """
+
+    qpos: torch.Tensor
+    anchor_qpos: torch.Tensor
+    history_len: int
+    fps: float
+
+    def __post_init__(self) -> None:
+        qpos, anchor = self.qpos, self.anchor_qpos
+        if not isinstance(qpos, torch.Tensor) or qpos.dim() != 3 or qpos.shape[-1] != 36:
+            got = list(qpos.shape) if isinstance(qpos, torch.Tensor) else type(qpos).__name__
+            raise ConditionError(f"MotionWindow.qpos: expected [B,L+H,36] world-frame qpos, got {got}")
+        if not (0 < self.history_len < qpos.shape[1]):
+            raise ConditionError(
+                f"MotionWindow.history_len: expected 0 < L < {qpos.shape[1]} (qpos frames), got {self.history_len}"
+            )
+        if not isinstance(anchor, torch.Tensor) or tuple(anchor.shape) != (qpos.shape[0], 36):
+            got = list(anchor.shape) if isinstance(anchor, torch.Tensor) else type(anchor).__name__
+            raise ConditionError(f"MotionWindow.anchor_qpos: expected [{qpos.shape[0]},36], got {got}")
+        if not (math.isfinite(self.fps) and self.fps > 0):
+            raise ConditionError(f"MotionWindow.fps: expected a finite rate > 0, got {self.fps!r}")
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.qpos.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.qpos.shape[1]) - self.history_len
+
+    @property
+    def history_qpos(self) -> torch.Tensor:
+        """[B,L,36] the history frames."""
+        return self.qpos[:, : self.history_len]
+
+    @property
+    def future_qpos(self) -> torch.Tensor:
+        """[B,H,36] the future frames the model learns to generate (what a derived condition describes)."""
+        return self.qpos[:, self.history_len :]
 
 
 class ModalitySpec(ABC):
@@ -220,6 +279,32 @@ class ModalitySpec(ABC):
         may create a file (e.g. a short WAV) in a temporary directory.
         """
 
+    def from_motion(self, window: MotionWindow, config: ModalityConfig) -> Condition | None:
+        """Optional: the batched Condition this modality would have for the motion of ``window``, or None.
+
+        Training calls it for a modality the batch lacks (a dataset of plain
+        G1 motion has no VR keypoints or waypoints), so that fine-tuning gets
+        targets derived from the motion itself (a *proxy*) instead of the null
+        condition. Return what :meth:`preprocess` + :meth:`collate` would give
+        for ``window.batch_size`` samples: frame modalities ``value``
+        ``[B,H,input_dim]`` in the anchor's canonical frame and a bool mask
+        ``[B,H]`` or ``[B]``; context modalities batch-first with a mask ``[B]``
+        or ``[B,N]``. It must be deterministic. The default returns None: the
+        modality cannot be derived, and absent samples get
+        :meth:`null_condition`.
+        """
+        return None
+
+    def from_cli(self, value: str) -> Any:
+        """The raw input for a command-line value (``omg generate --NAME VALUE`` / ``--input NAME=VALUE``).
+
+        The default passes the string through (a prompt, a path that
+        :meth:`preprocess` opens). Override it to load a file into an object
+        the runtime can re-anchor at every plan (one with ``with_anchor()``, or
+        a mapping), with errors naming the file.
+        """
+        return value
+
     def build_module(self, config: ModalityConfig, hidden_dim: int, num_layers: int) -> ModalityModule:
         """Encoder and adapter in one module, applied the way the backbone expects (see :class:`ModalityModule`)."""
         return ModalityModule(
@@ -255,6 +340,42 @@ class ModalityModule(nn.Module):
             return self.adapter(features, condition.mask)
         encoded: ContextTokens = self.encoder(condition)  # tokens [B,N,De], mask [B,N]
         return self.adapter(encoded.tokens, encoded.mask)
+
+
+def derives_from_motion(spec: ModalitySpec) -> bool:
+    """Whether ``spec`` implements :meth:`ModalitySpec.from_motion` (overrides the default)."""
+    return getattr(type(spec), "from_motion", None) is not ModalitySpec.from_motion
+
+
+def validate_derived_condition(
+    spec: ModalitySpec, config: ModalityConfig, condition: object, *, batch_size: int, horizon: int, where: str = ""
+) -> Condition:
+    """Check what ``spec.from_motion`` returned; raise PluginError naming the modality (and ``where``, its plugin).
+
+    Frame modalities: value ``[B,H,input_dim]`` (floating, finite) and a bool mask
+    ``[B,H]`` or ``[B]``; context modalities: value batch-first ``[B,...]`` and a
+    mask ``[B]`` or ``[B,N]``.
+    """
+    label = f"modality {spec.name!r}{f' ({where})' if where else ''}: from_motion()"
+    if not isinstance(condition, Condition):
+        raise PluginError(f"{label} must return a Condition or None, got {type(condition).__name__}")
+    value, mask = condition.value, condition.mask
+    if value.shape[0] != batch_size:
+        raise PluginError(f"{label}: expected batch {batch_size}, got value {list(value.shape)}")
+    if spec.interface == "frame":
+        dim = spec.input_dim(config)
+        if value.dim() != 3 or tuple(value.shape[1:]) != (horizon, dim):
+            raise PluginError(
+                f"{label}: a frame modality's value must be [B,H,input_dim] = [{batch_size},{horizon},{dim}], "
+                f"got {list(value.shape)}"
+            )
+        if tuple(mask.shape) not in ((batch_size, horizon), (batch_size,)):
+            raise PluginError(f"{label}: mask must be [{batch_size},{horizon}] or [{batch_size}], got {list(mask.shape)}")
+    elif mask.dim() == 2 and (value.dim() < 2 or mask.shape[1] != value.shape[1]):
+        raise PluginError(f"{label}: a [B,N] mask must match value [B,N,...], got {list(mask.shape)} vs {list(value.shape)}")
+    if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+        raise PluginError(f"{label}: value has non-finite entries")
+    return condition
 
 
 def validate_modality_name(name: object) -> str:

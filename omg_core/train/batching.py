@@ -12,8 +12,13 @@ The batch contract (``omg_core.data.WindowDataset``): ``history`` [B,L,125] and
   null condition, and ``collate`` batches them; the mask is then ANDed in
   through the one drop path (``omg_core.model.conditioning.drop``).
 
-A modality of the model that the batch lacks gets ``spec.null_condition``, so
-every modality module runs every step (DDP sees the same graph on every rank).
+A modality of the model that the batch lacks is **derived from the motion**
+when its spec implements ``from_motion`` (a proxy computed from the window's
+world-frame ``qpos`` [B,L+H,36] and ``anchor_qpos`` [B,36], e.g. the Pico
+devices a G1 would wear, or its root path as waypoints), else it gets
+``spec.null_condition``; either way every modality module runs every step
+(DDP sees the same graph on every rank). Training dropout then applies to a
+derived condition like to any other.
 """
 
 from __future__ import annotations
@@ -26,9 +31,11 @@ import torch
 from torch import Tensor
 
 from omg_core.diffusion.guidance import HISTORY_KEY
+from omg_core.errors import PluginError
 from omg_core.model.conditioning import Condition, ModelInputError, drop
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.normalizer import Normalizer
+from omg_core.plugins.spec import MotionWindow, derives_from_motion, validate_derived_condition
 
 __all__ = ["MOTION_KEYS", "ConditionBuilder", "FeatureRenormalizer", "mask_key"]
 
@@ -42,6 +49,18 @@ def mask_key(name: str) -> str:
 
 def _shape(tensor: Tensor) -> list[int]:
     return list(tensor.shape)
+
+
+def _provider(name: str) -> str:
+    """``plugin 'X' from package 'P'`` for error messages (empty if the registry does not know it)."""
+    from omg_core.plugins.manager import modality_provider
+
+    try:
+        info = modality_provider(name)
+    except Exception:  # a model built from a spec that is not registered (tests, notebooks)
+        return ""
+    package = f" from package {info.package!r}" if info.package else ""
+    return f"plugin {info.name!r}{package}"
 
 
 class ConditionBuilder:
@@ -98,8 +117,12 @@ class ConditionBuilder:
             conditions[name] = self.modality(name, batch, size).to(device)
         return conditions, future
 
+    def derives(self, name: str) -> bool:
+        """Whether modality ``name`` is derived from the motion when a batch lacks it (its spec has ``from_motion``)."""
+        return derives_from_motion(self.model.spec(name))
+
     def modality(self, name: str, batch: Mapping[str, Any], size: int) -> Condition:
-        """The batched Condition of modality ``name`` (null when the batch lacks it)."""
+        """The batched Condition of modality ``name`` (derived from the motion, or null, when the batch lacks it)."""
         spec, config = self.model.spec(name), self.model.modality_configs[name]
         value = batch.get(name)
         mask = batch.get(mask_key(name))
@@ -110,7 +133,8 @@ class ConditionBuilder:
             if mask.shape[0] != size:
                 raise ModelInputError(f"batch[{mask_key(name)!r}]: {mask.shape[0]} samples, the batch has {size}")
         if value is None:
-            return spec.null_condition(config, size, self.horizon)
+            derived = self._derive(name, batch, size) if derives_from_motion(spec) else None
+            return derived if derived is not None else spec.null_condition(config, size, self.horizon)
         if isinstance(value, Tensor):
             if value.dim() == 0 or value.shape[0] != size:
                 raise ModelInputError(f"batch[{name!r}]: expected batch-first [B={size},...], got {_shape(value)}")
@@ -123,6 +147,34 @@ class ConditionBuilder:
             f"batch[{name!r}]: expected a tensor of preprocessed features or a list of raw inputs, "
             f"got {type(value).__name__}"
         )
+
+    def _derive(self, name: str, batch: Mapping[str, Any], size: int) -> Condition | None:
+        """``spec.from_motion`` on the batch's window motion (None when the batch has no ``qpos``/``anchor_qpos``)."""
+        qpos, anchor = batch.get("qpos"), batch.get("anchor_qpos")
+        if qpos is None or anchor is None:
+            return None
+        config = self.model.config
+        length = config.history_len + config.horizon
+        if not isinstance(qpos, Tensor) or tuple(qpos.shape) != (size, length, 36):
+            got = _shape(qpos) if isinstance(qpos, Tensor) else type(qpos).__name__
+            raise ModelInputError(f"batch['qpos']: expected [B={size},{length},36] world-frame window qpos, got {got}")
+        if not isinstance(anchor, Tensor) or tuple(anchor.shape) != (size, 36):
+            got = _shape(anchor) if isinstance(anchor, Tensor) else type(anchor).__name__
+            raise ModelInputError(f"batch['anchor_qpos']: expected [B={size},36], got {got}")
+        spec, modality_config = self.model.spec(name), self.model.modality_configs[name]
+        window = MotionWindow(
+            qpos=qpos.to(torch.float32), anchor_qpos=anchor.to(torch.float32), history_len=config.history_len, fps=self.fps
+        )
+        condition = spec.from_motion(window, modality_config)
+        if condition is None:
+            return None
+        try:
+            validate_derived_condition(spec, modality_config, condition, batch_size=size, horizon=self.horizon)
+        except PluginError:  # again, naming the plugin (looked up only when something is wrong)
+            validate_derived_condition(
+                spec, modality_config, condition, batch_size=size, horizon=self.horizon, where=_provider(name)
+            )
+        return condition
 
     def _from_raw(self, name: str, raws: list[Any], mask: Tensor | None, size: int) -> Condition:
         if len(raws) != size:

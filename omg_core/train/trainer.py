@@ -883,7 +883,8 @@ class Trainer:
         """Fail early on data that cannot train the model's modalities (checked on the first batch)."""
         if self.batch_transform is not None:
             batch = self.batch_transform(batch)
-        missing = [name for name in self.model.modality_names if name not in batch]
+        # a modality whose spec implements from_motion is derived from the window's qpos (ConditionBuilder)
+        missing = [name for name in self.model.modality_names if name not in batch and not self.builder.derives(name)]
         target = self._finetune_info.get("modality")
         if target in missing:
             raise ConfigError(

@@ -10,7 +10,7 @@ from torch import Tensor, nn
 
 from omg_core.model.adapters import AdaLNAdapter, FiLMAdapter
 from omg_core.model.conditioning import Condition, ModelInputError
-from omg_core.plugins.spec import ConditionError, ModalitySpec
+from omg_core.plugins.spec import ConditionError, ModalitySpec, MotionWindow
 from omg_modalities.pico.canonical import FEATURE_DIM, pico_features
 from omg_modalities.pico.config import PicoConfig
 from omg_modalities.pico.keypoints import PicoKeypoints
@@ -87,6 +87,8 @@ class PicoSpec(ModalitySpec):
     ``{"keypoints" (T, 3, 7) | "path", "fps" | "timestamps", "anchor_qpos", ...}``.
     Condition: ``value`` [B,H,18] (per device canonical position, yaw, tilt), ``mask`` [B,H].
     Encoder: per-frame MLP; adapter: zero-init per-layer FiLM (the paper's) or AdaLN.
+    From motion (training on plain G1 motion): the G1 proxy devices of the future frames
+    (:func:`~omg_modalities.pico.proxy.g1_proxy_pico_keypoints`), every frame valid.
     """
 
     name = "pico"
@@ -114,6 +116,14 @@ class PicoSpec(ModalitySpec):
             value=torch.zeros(batch_size, horizon, FEATURE_DIM),
             mask=torch.zeros(batch_size, horizon, dtype=torch.bool),
         )
+
+    def from_motion(self, window: MotionWindow, config: PicoConfig) -> Condition:
+        from omg_modalities.pico.proxy import g1_proxy_pico_keypoints
+
+        # float64 FK and canonicalization, as preprocess does for recorded devices; the model trains in float32
+        positions, quaternions = g1_proxy_pico_keypoints(window.future_qpos.double())  # [B,H,3,3], [B,H,3,4]
+        features = pico_features(positions, quaternions, window.anchor_qpos.double()).float()  # [B,H,18]
+        return Condition(value=features, mask=torch.ones(features.shape[:2], dtype=torch.bool))
 
     def example_input(self, config: PicoConfig, horizon: int, fps: float) -> PicoKeypoints:
         return example_keypoints(horizon, fps)

@@ -1,0 +1,109 @@
+"""Copy a trained run into the package as the default model (``omg_core/assets/models/default``).
+
+    python experiments/default_model/ship.py RUN [--eval-dir DIR]... [--dest DIR] [--max-mb 20]
+
+Loads RUN's exported model (the EMA weights), checks that it names its text
+encoder portably (``pkg://`` or a hub id, never this machine's absolute path),
+re-saves it with ``save_pretrained`` (config.json + safetensors, atomic) and
+records in ``config.json``'s metadata how it was trained (the run's resolved
+config, steps, wall time, throughput, machine) and, with ``--eval-dir``, the
+``results.json`` summaries of ``omg eval`` runs. The model card
+(``MODEL_CARD.md`` next to this script) is copied in as ``README.md``.
+Fails, leaving the previous default untouched, when the result exceeds
+``--max-mb``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+DEFAULT_DEST = REPO / "omg_core" / "assets" / "models" / "default"
+
+
+def _training_record(run: Path) -> dict[str, Any]:
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    train = [r for r in records if r.get("type") == "train"]
+    val = [r for r in records if r.get("type") == "val"]
+    last = train[-1]
+    return {
+        "config": json.loads((run / "train_config.json").read_text()),
+        "steps": last["step"],
+        "samples": last["samples"],
+        "wall_seconds": round(last["elapsed_s"], 1),
+        "samples_per_second": round(last["samples"] / last["elapsed_s"], 1),
+        "val_curve": [[r["step"], round(r["loss"], 5), round(r.get("loss_null", float("nan")), 5)] for r in val],
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip() + f", {_cpu_count()} logical CPUs",
+    }
+
+
+def _cpu_count() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _eval_summary(eval_dir: Path) -> dict[str, Any]:
+    results = json.loads((eval_dir / "results.json").read_text())
+    keep = ("task", "metrics", "reference", "baseline", "ratios", "summary", "config", "timings")
+    return {key: results[key] for key in keep if key in results}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run", type=Path, help="Training run directory (omg train --out).")
+    parser.add_argument("--eval-dir", type=Path, action="append", default=[], help="An `omg eval --out` directory.")
+    parser.add_argument("--dest", type=Path, default=DEFAULT_DEST)
+    parser.add_argument("--max-mb", type=float, default=20.0)
+    args = parser.parse_args(argv)
+
+    from omg_core.model.pretrained import load_pretrained, save_pretrained
+
+    model, normalizer, checkpoint = load_pretrained(args.run)
+    for config in model.modality_configs.values():
+        encoder = getattr(config, "encoder", None)
+        if encoder is not None and Path(encoder).is_absolute():
+            raise SystemExit(f"{args.run}: modality {config.kind!r} names a machine-specific encoder path {encoder!r}")
+    metadata = dict(checkpoint.metadata)
+    metadata["training"] = {**metadata.get("training", {}), **_training_record(args.run)}
+    metadata["data"] = {
+        "dataset": "g1-moves (experientialtech/g1-moves), CC-BY-4.0: 52 clips at 30 FPS",
+        "split": "clip-level: sha256('0:<clip>') < 0.1 -> held out (val)",
+        "held_out_clips": sorted(_held_out_clips(args.run)),
+    }
+    if args.eval_dir:
+        metadata["evaluation"] = {d.name: _eval_summary(d) for d in args.eval_dir}
+
+    staging = args.dest.parent / f".{args.dest.name}.ship"
+    shutil.rmtree(staging, ignore_errors=True)
+    save_pretrained(model, staging, normalizer=normalizer, fps=checkpoint.fps, metadata=metadata)
+    shutil.copyfile(HERE / "MODEL_CARD.md", staging / "README.md")
+    size_mb = sum(p.stat().st_size for p in staging.rglob("*") if p.is_file()) / 1e6
+    if size_mb > args.max_mb:
+        shutil.rmtree(staging)
+        raise SystemExit(f"the model is {size_mb:.1f} MB, over --max-mb {args.max_mb}")
+    backup = args.dest.parent / f".{args.dest.name}.old"
+    shutil.rmtree(backup, ignore_errors=True)
+    if args.dest.exists():
+        args.dest.rename(backup)
+    staging.rename(args.dest)
+    shutil.rmtree(backup, ignore_errors=True)
+    print(json.dumps({"dest": str(args.dest), "size_mb": round(size_mb, 2)}))
+    return 0
+
+
+def _held_out_clips(run: Path) -> list[str]:
+    config = json.loads((run / "train_config.json").read_text())
+    clips = json.loads((Path(config["data"]["path"]) / "clips.json").read_text())
+    return [clip["id"] for clip in clips if clip["split"] == config["data"]["val_split"]]
+
+
+if __name__ == "__main__":
+    sys.exit(main())
