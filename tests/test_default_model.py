@@ -47,7 +47,7 @@ def test_the_model_card_states_data_license_training_and_metrics():
 
 def test_from_pretrained_without_a_path_generates_upright_finite_motion():
     pipe = OMG.from_pretrained()
-    assert sorted(pipe.modality_names) == ["human_ref", "text"]
+    assert sorted(pipe.modalities) == ["human_ref", "text"]
     motion = pipe.generate(text="a karate front kick", seconds=2.0, steps=10, seed=0)
     qpos = np.asarray(motion.qpos)
     assert qpos.shape == (60, 36) and np.isfinite(qpos).all()

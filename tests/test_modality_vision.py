@@ -580,3 +580,24 @@ def test_save_and_load_pretrained_gives_identical_outputs(tmp_path, motion_windo
         assert torch.equal(model(x0, t, conditions), loaded(x0, t, conditions))
     gates = [m.modality_modules["vision"].adapter.log_gate for m in (model, loaded)]
     assert torch.equal(gates[0], gates[1])
+
+
+def test_from_cli_reads_image_colon_command(tmp_path):
+    from PIL import Image
+
+    from omg_core.plugins.spec import ConditionError
+    from omg_modalities.vision import VisionConfig
+    from omg_modalities.vision.spec import VisionSpec
+
+    spec, config = VisionSpec(), VisionConfig()
+    frame = tmp_path / "frame.png"
+    Image.fromarray(np.full((config.image_size, config.image_size, 3), 128, dtype=np.uint8)).save(frame)
+    raw = spec.from_cli(f"{frame}:red")
+    condition = spec.preprocess(raw, config, horizon=60, fps=30.0)
+    assert condition.value.shape == (1, 3, config.image_size, config.image_size) and bool(condition.mask.all())
+    with pytest.raises(ConditionError, match="expected IMAGE:COMMAND"):
+        spec.from_cli(str(frame))
+    with pytest.raises(ConditionError, match="no image file"):
+        spec.from_cli(f"{tmp_path / 'missing.png'}:red")
+    with pytest.raises(ConditionError, match="unknown command"):
+        spec.preprocess(spec.from_cli(f"{frame}:purple"), config, horizon=60, fps=30.0)

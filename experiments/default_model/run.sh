@@ -7,11 +7,14 @@ HERE=$(cd "$(dirname "$0")" && pwd)
 
 # 1. data: g1-moves at 30 FPS + captions + a human_ref proxy per clip, 5 of 52 clips held out
 python "$HERE/build_dataset.py" "$WORK"
-# 2. train (2-core CPU: about 1.5 h; resumable with --resume after any interruption)
+# 2. train (2-core CPU: about 75 min; resumable with --resume after any interruption)
 omg train --config "$HERE/train.yaml" --data "$WORK/dataset" --out "$WORK/default-run" --json
 # 3. evaluate on the held-out clips (val split): 2 s reconstruction vs the repeat-last-frame baseline, 30 s rollouts
-omg eval --model "$WORK/default-run" --data "$WORK/dataset" --task text --baseline repeat-last \
-    --num-samples 256 --no-sim --out "$WORK/eval-text" --json
-omg eval --model "$WORK/default-run" --data "$WORK/dataset" --task rollout --out "$WORK/eval-rollout" --json
+omg eval --model "$WORK/default-run" --data "$WORK/dataset" --task human_ref --num-samples 64 --out "$WORK/eval-hr" --json
+omg eval --model "$WORK/default-run" --data "$WORK/dataset" --task text --num-samples 64 --out "$WORK/eval-text" --json
+omg eval --model "$WORK/default-run" --data "$WORK/dataset" --task rollout --num-samples 8 --out "$WORK/eval-roll" --json
+omg eval --model "$WORK/default-run" --data "$WORK/dataset" --task rollout --num-samples 8 --execute-seconds 2.0 \
+    --no-sim --out "$WORK/eval-roll2" --json
 # 4. copy it into the package (fails over 20 MB)
-python "$HERE/ship.py" "$WORK/default-run" --eval-dir "$WORK/eval-text" --eval-dir "$WORK/eval-rollout"
+python "$HERE/ship.py" "$WORK/default-run" --eval-dir "$WORK/eval-hr" --eval-dir "$WORK/eval-text" \
+    --eval-dir "$WORK/eval-roll" --eval-dir "$WORK/eval-roll2"

@@ -33,12 +33,20 @@ def _training_record(run: Path) -> dict[str, Any]:
     train = [r for r in records if r.get("type") == "train"]
     val = [r for r in records if r.get("type") == "val"]
     last = train[-1]
+    # elapsed_s restarts at 0 in each resumed segment: sum the segments
+    wall, previous = 0.0, 0.0
+    for record in train:
+        if record["elapsed_s"] < previous:
+            wall += previous
+        previous = record["elapsed_s"]
+    wall += previous
     return {
         "config": json.loads((run / "train_config.json").read_text()),
         "steps": last["step"],
         "samples": last["samples"],
-        "wall_seconds": round(last["elapsed_s"], 1),
-        "samples_per_second": round(last["samples"] / last["elapsed_s"], 1),
+        "wall_seconds": round(wall, 1),
+        "samples_per_second": round(last["samples"] / wall, 1),
+        "segments": 1 + sum(1 for a, b in zip(train, train[1:]) if b["elapsed_s"] < a["elapsed_s"]),
         "val_curve": [[r["step"], round(r["loss"], 5), round(r.get("loss_null", float("nan")), 5)] for r in val],
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip() + f", {_cpu_count()} logical CPUs",
     }

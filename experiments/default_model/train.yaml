@@ -4,7 +4,7 @@ backbone_overrides:
   hidden_dim: 224
   num_layers: 4
   x0_residual: last_history   # x0_hat = last history frame + network output: easy low-noise regime
-steps: 6000
+steps: 3600
 batch_size: 64
 seed: 0
 modalities:

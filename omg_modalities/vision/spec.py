@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
@@ -10,7 +11,7 @@ from torch import nn
 
 from omg_core.model.adapters import ContextProjector
 from omg_core.model.conditioning import Condition
-from omg_core.plugins.spec import ModalitySpec
+from omg_core.plugins.spec import ConditionError, ModalitySpec
 from omg_modalities.vision.config import VisionConfig
 from omg_modalities.vision.encoder import PatchEncoder
 from omg_modalities.vision.preprocess import COMMAND_KEY, VisionInput, preprocess_vision
@@ -53,6 +54,18 @@ class VisionSpec(ModalitySpec):
     def preprocess(self, raw: Any, config: VisionConfig, *, horizon: int, fps: float) -> Condition:
         # One frame conditions the whole window (the paper's "current mounted-camera frame").
         return preprocess_vision(raw, config)
+
+    def from_cli(self, value: str) -> VisionInput:
+        # "IMAGE:COMMAND" (e.g. frame.png:red); the command is checked against the config in preprocess.
+        path, sep, command = value.rpartition(":")
+        if not sep or not path or not command.strip():
+            raise ConditionError(
+                f"vision input {value!r}: expected IMAGE:COMMAND, an image file and one of the model's commands "
+                "(see `omg plugins list`), e.g. frame.png:red"
+            )
+        if not os.path.isfile(path):
+            raise ConditionError(f"vision input {value!r}: no image file {path!r}")
+        return VisionInput(image=path, command=command)
 
     def build_encoder(self, config: VisionConfig, hidden_dim: int) -> nn.Module:
         return PatchEncoder(config)
