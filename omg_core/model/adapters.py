@@ -23,12 +23,13 @@ from omg_core.errors import ConfigError
 from omg_core.model.conditioning import (
     ADALN_CHUNKS,
     FILM_CHUNKS,
+    Condition,
     ContextTokens,
     FrameModulation,
     ModelInputError,
 )
 
-__all__ = ["AdaLNAdapter", "ContextProjector", "FiLMAdapter", "FrameAdapter", "zero_module"]
+__all__ = ["AdaLNAdapter", "ContextProjector", "FiLMAdapter", "FrameAdapter", "FrameMLPEncoder", "zero_module"]
 
 ModuleT = TypeVar("ModuleT", bound=nn.Module)
 
@@ -178,3 +179,31 @@ class ContextProjector(nn.Module):
         if self.norm is not None:
             tokens = self.norm(tokens)
         return ContextTokens(tokens=tokens, mask=mask, gate=self.gate)
+
+
+class FrameMLPEncoder(nn.Module):
+    """Condition value ``[B,H,in_dim]`` -> features ``[B,H,width]`` by ``layers`` Linear layers with GELU between.
+
+    Frames are encoded independently (the FiLM adapter aligns them with the
+    backbone's frames); masked frames are encoded too, and the adapter zeroes them.
+    """
+
+    def __init__(self, in_dim: int, width: int, layers: int, *, name: str) -> None:
+        super().__init__()
+        self.in_dim = in_dim
+        self.width = width
+        self.name = name
+        blocks: list[nn.Module] = []
+        for index in range(layers):
+            blocks.append(nn.Linear(in_dim if index == 0 else width, width))
+            if index < layers - 1:
+                blocks.append(nn.GELU())
+        self.mlp = nn.Sequential(*blocks)
+
+    def forward(self, condition: Condition) -> Tensor:
+        value = condition.value
+        if value.dim() != 3 or value.shape[2] != self.in_dim:
+            raise ModelInputError(
+                f"{self.name} encoder: expected Condition.value [B,H,{self.in_dim}], got {list(value.shape)}"
+            )
+        return self.mlp(value)  # [B,H,in_dim] -> [B,H,width]

@@ -6,10 +6,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import nn
 
-from omg_core.model.adapters import AdaLNAdapter, FiLMAdapter
-from omg_core.model.conditioning import Condition, ModelInputError
+from omg_core.model.adapters import AdaLNAdapter, FiLMAdapter, FrameMLPEncoder
+from omg_core.model.conditioning import Condition
 from omg_core.plugins.spec import ConditionError, ModalitySpec, MotionWindow
 from omg_modalities.pico.canonical import FEATURE_DIM, pico_features
 from omg_modalities.pico.config import PicoConfig
@@ -18,25 +18,11 @@ from omg_modalities.pico.keypoints import PicoKeypoints
 __all__ = ["PicoEncoder", "PicoSpec", "example_keypoints", "preprocess_pico"]
 
 
-class PicoEncoder(nn.Module):
-    """Condition value ``[B,H,18]`` -> ``[B,H,width]``: ``layers`` Linear layers with GELU between, per frame."""
+class PicoEncoder(FrameMLPEncoder):
+    """Condition value ``[B,H,18]`` -> ``[B,H,width]``: a per-frame MLP (the adapter zeroes masked frames)."""
 
     def __init__(self, width: int, layers: int) -> None:
-        super().__init__()
-        blocks: list[nn.Module] = []
-        for index in range(layers):
-            blocks.append(nn.Linear(FEATURE_DIM if index == 0 else width, width))
-            if index < layers - 1:
-                blocks.append(nn.GELU())
-        self.mlp = nn.Sequential(*blocks)
-
-    def forward(self, condition: Condition) -> Tensor:
-        value = condition.value
-        if value.dim() != 3 or value.shape[2] != FEATURE_DIM:
-            raise ModelInputError(
-                f"pico encoder: expected Condition.value [B,H,{FEATURE_DIM}], got {list(value.shape)}"
-            )
-        return self.mlp(value)  # [B,H,18] -> [B,H,width]
+        super().__init__(FEATURE_DIM, width, layers, name="pico")
 
 
 def preprocess_pico(raw: Any, *, horizon: int, fps: float) -> Condition:

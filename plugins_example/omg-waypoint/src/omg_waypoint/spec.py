@@ -8,11 +8,17 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from omg_core.model.adapters import FiLMAdapter
-from omg_core.model.conditioning import Condition, ModelInputError
+from omg_core.model.adapters import FiLMAdapter, FrameMLPEncoder
+from omg_core.model.conditioning import Condition
 from omg_core.plugins.spec import ConditionError, ModalitySpec, MotionWindow
 from omg_waypoint.config import WaypointConfig
-from omg_waypoint.waypoints import FEATURE_DIM, Waypoints, canonical_waypoint_features, load_waypoints, waypoint_features
+from omg_waypoint.waypoints import (
+    FEATURE_DIM,
+    Waypoints,
+    canonical_waypoint_features,
+    load_waypoints,
+    waypoint_features,
+)
 
 __all__ = ["WaypointEncoder", "WaypointSpec", "derived_waypoint_mask"]
 
@@ -20,23 +26,11 @@ __all__ = ["WaypointEncoder", "WaypointSpec", "derived_waypoint_mask"]
 _KEYFRAME_STRIDE = 15
 
 
-class WaypointEncoder(nn.Module):
+class WaypointEncoder(FrameMLPEncoder):
     """Condition value ``[B,H,5]`` -> ``[B,H,width]``: a per-frame MLP (the adapter zeroes masked frames)."""
 
     def __init__(self, width: int, layers: int) -> None:
-        super().__init__()
-        blocks: list[nn.Module] = []
-        for index in range(layers):
-            blocks.append(nn.Linear(FEATURE_DIM if index == 0 else width, width))
-            if index < layers - 1:
-                blocks.append(nn.GELU())
-        self.mlp = nn.Sequential(*blocks)
-
-    def forward(self, condition: Condition) -> Tensor:
-        value = condition.value
-        if value.dim() != 3 or value.shape[2] != FEATURE_DIM:
-            raise ModelInputError(f"waypoint encoder: expected Condition.value [B,H,{FEATURE_DIM}], got {list(value.shape)}")
-        return self.mlp(value)  # [B,H,5] -> [B,H,width]
+        super().__init__(FEATURE_DIM, width, layers, name="waypoint")
 
 
 def _window_keys(anchor_qpos: Tensor) -> list[int]:
