@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from test_train_batching import train_dataset_dir  # noqa: F401  (shared session fixture)
 
 from omg_core.errors import CheckpointError, ConfigError
+from omg_core.model import Condition
 from omg_core.model.pretrained import load_pretrained
 from omg_core.train import (
     TrainConfig,
@@ -282,3 +283,34 @@ def test_fraction_keeps_the_papers_slices(tmp_path, train_dataset_dir):  # noqa:
     assert len(trainer.train_dataset) == len(expected) < len(WindowDataset(train_dataset_dir)) // 10 + 1
     assert list(trainer.train_dataset.indices) == expected.tolist()
     shutil.rmtree(tmp_path / "run", ignore_errors=True)
+
+
+def test_history_noise_augments_only_the_training_history(tmp_path, train_dataset_dir):  # noqa: F811
+    from omg_core.diffusion import HISTORY_KEY
+
+    clean = Trainer(tiny_config(train_dataset_dir, modalities={"human_ref": {}}), tmp_path / "clean")
+    noisy = Trainer(tiny_config(train_dataset_dir, modalities={"human_ref": {}}, history_noise=0.5), tmp_path / "noisy")
+    history = Condition(torch.zeros(4, 10, 125), torch.ones(4, dtype=torch.bool))
+    rows = torch.arange(4)
+    first = noisy._noisy_history(history, 4, rows, step=3)
+    assert torch.equal(first.value, noisy._noisy_history(history, 4, rows, step=3).value)  # resume-safe
+    assert not torch.equal(first.value, noisy._noisy_history(history, 4, rows, step=4).value)
+    per_sample_std = first.value.flatten(1).std(dim=1)  # [4]: each sample's own noise level, at most 0.5
+    assert bool((per_sample_std < 0.55).all()) and float(per_sample_std.max()) > 0.05
+    assert torch.equal(first.mask, history.mask)
+    # the second half of a 8-sample step is what rank 1 of 2 sees: the same numbers as in the whole batch
+    whole = noisy._noisy_history(Condition(torch.zeros(8, 10, 125), torch.ones(8, dtype=torch.bool)), 8,
+                                 torch.arange(8), step=3)
+    half = noisy._noisy_history(history, 8, torch.arange(4, 8), step=3)
+    assert torch.equal(whole.value[4:], half.value)
+    # the diffusion draws do not move, and neither does validation (clean history)
+    for a, b in zip(clean.draw(4, rows, 0, 3), noisy.draw(4, rows, 0, 3)):
+        if isinstance(a, dict):
+            assert all(torch.equal(a[k], b[k]) for k in a)
+        else:
+            assert torch.equal(a, b)
+    noisy.model.load_state_dict(clean.model.state_dict())
+    assert clean.validate() == noisy.validate()
+    with pytest.raises(ConfigError, match="history_noise"):
+        tiny_config(train_dataset_dir, history_noise=-0.1)
+    assert HISTORY_KEY == "history"

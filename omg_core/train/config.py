@@ -172,6 +172,13 @@ class TrainConfig(_Section):
         description="Run the attention core in fp32 under bf16 autocast; auto: on CPU only, where bf16 attention "
         "backward is slow (see docs/training.md).",
     )
+    history_noise: float = Field(
+        0.0,
+        ge=0.0,
+        description="Noise augmentation of the history: each training sample's normalized history features get "
+        "Gaussian noise of a std drawn uniformly from [0, history_noise] (0: off, the paper). Makes the model "
+        "robust to its own slightly-off history when it replans; validation always sees clean history.",
+    )
     seed: int = Field(0, description="Seed of initialization, data order, noise, timesteps and dropout.")
     device: str = Field("auto", description="auto (cuda:LOCAL_RANK if available, else cpu), cpu, cuda, cuda:N.")
     num_threads: int | None = Field(

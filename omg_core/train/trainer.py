@@ -546,6 +546,16 @@ class Trainer:
         rows = rows.to(self.device)
         return timesteps[rows], noise[rows], {name: kept[rows] for name, kept in keep.items()}
 
+    def _noisy_history(self, history: Condition, total: int, rows: Tensor, step: int) -> Condition:
+        """History features + N(0, s^2), s ~ U[0, history_noise] per sample; drawn like :meth:`draw` (rank-free)."""
+        # sub-stream 1 of the step's generators: the timestep / noise / dropout draws stay as without augmentation
+        cpu, dev = step_generators(self.config.seed, _TRAIN_STREAM, step, 1, self.device)
+        _, length, features = history.value.shape
+        scale = torch.rand(total, 1, 1, generator=cpu).to(self.device) * self.config.history_noise  # [total,1,1]
+        noise = torch.randn(total, length, features, generator=dev, device=self.device)  # [total,L,F]
+        rows = rows.to(self.device)
+        return Condition(history.value + (scale[rows] * noise[rows]).to(history.value.dtype), history.mask)
+
     def _rows(self, micro: int, batch_size: int) -> tuple[int, Tensor]:
         """(samples per optimizer step, this rank's rows of micro-batch ``micro``).
 
@@ -574,6 +584,8 @@ class Trainer:
         timesteps, noise, keep = self.draw(total, rows, stream, step)
         for name, kept in keep.items():
             conditions[name] = drop(conditions[name], kept)
+        if self.config.history_noise > 0 and stream == _TRAIN_STREAM:
+            conditions[HISTORY_KEY] = self._noisy_history(conditions[HISTORY_KEY], total, rows, step)
         x_t = self.diffusion.add_noise(future, noise, timesteps)
         with autocast(self.device, self.config.precision, self.fp32_attention):
             prediction = module(x_t, timesteps, conditions)
