@@ -9,12 +9,17 @@ HERE=$(cd "$(dirname "$0")" && pwd)
 python "$HERE/build_dataset.py" "$WORK"
 # 2. train (2-core CPU: about 75 min; resumable with --resume after any interruption)
 omg train --config "$HERE/train.yaml" --data "$WORK/dataset" --out "$WORK/default-run" --json
+# 2b. continue it with noise augmentation of the history (robustness to its own history when replanning)
+omg finetune --modality text --from "$WORK/default-run" --data "$WORK/dataset" --out "$WORK/hn-run" --steps 1500 \
+    --batch-size 64 --lr 2e-4 --set lr_schedule.warmup_steps=50 --set lr_schedule.min_lr=1e-5 --set ema.enabled=true \
+    --set ema.decay=0.999 --set history_noise=0.3 --set checkpoint.every=250 --set checkpoint.keep_last=2 \
+    --set validation.every=500 --set validation.max_batches=8 --json
 # 3. evaluate on the held-out clips (val split): 2 s reconstruction vs the repeat-last-frame baseline, 30 s rollouts
-omg eval --model "$WORK/default-run" --data "$WORK/dataset" --task human_ref --num-samples 64 --out "$WORK/eval-hr" --json
-omg eval --model "$WORK/default-run" --data "$WORK/dataset" --task text --num-samples 64 --out "$WORK/eval-text" --json
-omg eval --model "$WORK/default-run" --data "$WORK/dataset" --task rollout --num-samples 8 --out "$WORK/eval-roll" --json
-omg eval --model "$WORK/default-run" --data "$WORK/dataset" --task rollout --num-samples 8 --execute-seconds 2.0 \
+omg eval --model "$WORK/hn-run" --data "$WORK/dataset" --task human_ref --num-samples 64 --out "$WORK/eval-hr" --json
+omg eval --model "$WORK/hn-run" --data "$WORK/dataset" --task text --num-samples 64 --out "$WORK/eval-text" --json
+omg eval --model "$WORK/hn-run" --data "$WORK/dataset" --task rollout --num-samples 8 --out "$WORK/eval-roll" --json
+omg eval --model "$WORK/hn-run" --data "$WORK/dataset" --task rollout --num-samples 8 --execute-seconds 2.0 \
     --no-sim --out "$WORK/eval-roll2" --json
 # 4. copy it into the package (fails over 20 MB)
-python "$HERE/ship.py" "$WORK/default-run" --eval-dir "$WORK/eval-hr" --eval-dir "$WORK/eval-text" \
+python "$HERE/ship.py" "$WORK/hn-run" --base-run "$WORK/default-run" --eval-dir "$WORK/eval-hr" --eval-dir "$WORK/eval-text" \
     --eval-dir "$WORK/eval-roll" --eval-dir "$WORK/eval-roll2"

@@ -68,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("run", type=Path, help="Training run directory (omg train --out).")
     parser.add_argument("--eval-dir", type=Path, action="append", default=[], help="An `omg eval --out` directory.")
+    parser.add_argument("--base-run", type=Path, help="The run RUN was fine-tuned from (recorded with it).")
     parser.add_argument("--dest", type=Path, default=DEFAULT_DEST)
     parser.add_argument("--max-mb", type=float, default=20.0)
     args = parser.parse_args(argv)
@@ -81,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"{args.run}: modality {config.kind!r} names a machine-specific encoder path {encoder!r}")
     metadata = dict(checkpoint.metadata)
     metadata["training"] = {**metadata.get("training", {}), **_training_record(args.run)}
+    if args.base_run is not None:
+        metadata["training"]["base"] = _training_record(args.base_run)
     metadata["data"] = {
         "dataset": "g1-moves (experientialtech/g1-moves), CC-BY-4.0: 52 clips at 30 FPS",
         "split": "clip-level: sha256('0:<clip>') < 0.1 -> held out (val)",
