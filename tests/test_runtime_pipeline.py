@@ -182,6 +182,49 @@ def test_resolve_guidance_follows_the_paper_defaults():
         resolve_guidance(True, ["text"], defaults)
 
 
+def test_resolve_guidance_prefers_the_models_recommended_scales():
+    defaults, recommended = {"text": 3.0, "audio": 1.5}, {"text": 1.0}
+    assert resolve_guidance(None, ["text"], defaults, recommended=recommended) == Guidance.global_scale(1.0)
+    # a lone modality the model has no recommendation for keeps the paper's 2.5
+    assert resolve_guidance(None, ["audio"], defaults, recommended=recommended) == Guidance.global_scale(2.5)
+    both = resolve_guidance(None, ["text", "audio"], defaults, recommended=recommended)
+    assert both.plan(["text", "audio"]).scales == (1.0, 1.5)
+    # explicit requests win; modalities they leave out fall back to the recommendation
+    assert resolve_guidance(4, ["text"], defaults, recommended=recommended) == Guidance.global_scale(4.0)
+    partial = resolve_guidance({"audio": 2.0}, ["text", "audio"], defaults, recommended=recommended)
+    assert partial.plan(["text", "audio"]).scales == (1.0, 2.0)
+
+
+def test_checkpoint_recommended_guidance_reaches_generate(plugin, run_dir, tmp_path):
+    import json
+    import shutil
+
+    from omg_core.model.pretrained import CONFIG_NAME, load_pretrained
+
+    tuned = tmp_path / "tuned"
+    shutil.copytree(run_dir, tuned)
+    config = json.loads((tuned / CONFIG_NAME).read_text())
+    assert config["recommended_guidance"] == {}
+    config["recommended_guidance"] = {"tag": 1.25}
+    (tuned / CONFIG_NAME).write_text(json.dumps(config))
+    pipe = OMG.from_pretrained(tuned)
+    assert pipe.recommended_guidance == {"tag": 1.25}
+    motion = pipe.generate(tag="dance", seconds=1.0, seed=0, steps=STEPS)
+    assert motion.meta["guidance"] == Guidance.global_scale(1.25).to_dict()
+    assert motion.meta["model"]["recommended_guidance"] == {"tag": 1.25}
+    # the tuned default equals asking for that scale explicitly
+    explicit = OMG.from_pretrained(run_dir).generate(tag="dance", seconds=1.0, seed=0, steps=STEPS, guidance=1.25)
+    np.testing.assert_array_equal(motion.features_normalized, explicit.features_normalized)
+    # save_pretrained writes it; names outside the model's modalities are rejected with the file named
+    model, normalizer, _ = load_pretrained(tuned)
+    resaved = model.save_pretrained(tmp_path / "resaved", normalizer=normalizer, recommended_guidance={"audio": 1.0})
+    assert OMG.from_pretrained(resaved).recommended_guidance == {"audio": 1.0}
+    config["recommended_guidance"] = {"video": 1.0}
+    (tuned / CONFIG_NAME).write_text(json.dumps(config))
+    with pytest.raises(CheckpointError, match=r"config\.json.*video.*not a modality"):
+        OMG.from_pretrained(tuned)
+
+
 def test_bf16_pipeline_stays_close_to_fp32(run_dir, pipe):
     fp32 = pipe.generate(tag="walk", seconds=1.0, seed=0, steps=STEPS)
     bf16_pipe = OMG.from_pretrained(run_dir, dtype=torch.bfloat16)

@@ -19,6 +19,7 @@ from omg_core.runtime.streaming import (
     PlanContext,
     Segment,
     Timeline,
+    blend_plan_start,
     joint_jerk,
     transition_report,
     window_condition,
@@ -235,6 +236,56 @@ def test_stream_validates_its_arguments(pipe):
         pipe.stream(conditions=Timeline([(0, 1, {"text": "a wave"})]))
     with pytest.raises(ConfigError, match="'vision' is not a modality"):
         pipe.stream(conditions={"tag": "walk"}, guidance={"vision": 1.0})
+
+
+def test_blend_plan_start_continues_the_history_and_fades_out():
+    generator = torch.Generator().manual_seed(0)
+    history = torch.cumsum(0.01 * torch.randn(10, 125, generator=generator, dtype=torch.float64), dim=0)
+    plan = history[-1] + 0.3 + torch.cumsum(0.01 * torch.randn(60, 125, generator=generator, dtype=torch.float64), 0)
+    blended = blend_plan_start(plan, history, 8)
+    # the first frame is the history's constant-velocity continuation, frames 8.. are the plan's own
+    torch.testing.assert_close(blended[0], 2 * history[-1] - history[-2])
+    torch.testing.assert_close(blended[8:], plan[8:])
+    offset = (2 * history[-1] - history[-2]) - plan[0]
+    torch.testing.assert_close(blended[4] - plan[4], 0.5 * offset)  # linear decay: 1 - 4/8
+    # the velocities inside the plan stay the plan's, up to the constant offset / frames
+    step = (blended[1:8] - blended[:7]) - (plan[1:8] - plan[:7])
+    torch.testing.assert_close(step, (-offset / 8).expand_as(step))
+    assert torch.equal(blend_plan_start(plan, history, 0), plan)
+    torch.testing.assert_close(blend_plan_start(plan, history[-1:], 3)[0], history[-1])  # one frame: hold it
+    with pytest.raises(ConfigError, match="seam_blend_frames must be >= 0"):
+        blend_plan_start(plan, history, -1)
+    with pytest.raises(ConfigError, match=r"expected plan \[H, F\] and history \[L, F\]"):
+        blend_plan_start(plan, history[:, :36], 4)
+
+
+def test_seam_blending_removes_the_jump_where_plans_join(pipe):
+    def seam_jumps(chunks) -> tuple[float, float]:
+        jumps, inside = [], []
+        for previous, chunk in itertools.pairwise(chunks):
+            joints = np.concatenate([previous.executed_qpos[-2:, 7:], chunk.executed_qpos[:1, 7:]])  # (3, 29)
+            velocity_before, velocity_after = joints[1] - joints[0], joints[2] - joints[1]
+            jumps.append(np.abs(velocity_after - velocity_before).mean())  # the seam's acceleration
+            inside.append(np.abs(np.diff(chunk.executed_qpos[:, 7:], n=2, axis=0)).mean())
+        return float(np.mean(jumps)), float(np.mean(inside))
+
+    raw = list(pipe.stream(conditions={"tag": "walk"}, seconds=2.0, steps=STEPS, seed=2, seam_blend_frames=0))
+    blended = list(pipe.stream(conditions={"tag": "walk"}, seconds=2.0, steps=STEPS, seed=2))
+    assert pipe.seam_blend_frames == 8
+    raw_jump, raw_inside = seam_jumps(raw)
+    blended_jump, _ = seam_jumps(blended)
+    assert raw_jump > raw_inside  # the untrained model's plans start away from their history
+    assert blended_jump < 1e-4 * raw_jump  # continued at constant velocity: no acceleration at the seam
+    # the first plan starts from the standing history, so it is the same up to its blended frames
+    np.testing.assert_allclose(blended[0].planned_qpos[8:], raw[0].planned_qpos[8:], atol=1e-6)
+    for chunk in blended:  # features, normalized features and qpos stay one motion
+        np.testing.assert_allclose(
+            pipe.normalizer.normalize(torch.from_numpy(chunk.features)).numpy(), chunk.features_normalized, atol=1e-4
+        )
+    motion = pipe.generate(tag="walk", seconds=1.0, steps=STEPS, seam_blend_frames=3)
+    assert motion.meta["seam_blend_frames"] == 3
+    with pytest.raises(ConfigError, match="seam_blend_frames must be an int >= 0"):
+        pipe.generate(tag="walk", seconds=1.0, steps=STEPS, seam_blend_frames=-2)
 
 
 # --------------------------------------------------------------------------- smoothness

@@ -1,13 +1,15 @@
 """Copy a trained run into the package as the default model (``omg_core/assets/models/default``).
 
-    python experiments/default_model/ship.py RUN [--eval-dir DIR]... [--dest DIR] [--max-mb 20]
+    python experiments/default_model/ship.py RUN [--eval-dir DIR]... [--guidance text=1.0] [--dest DIR] [--max-mb 20]
 
 Loads RUN's exported model (the EMA weights), checks that it names its text
 encoder portably (``pkg://`` or a hub id, never this machine's absolute path),
 re-saves it with ``save_pretrained`` (config.json + safetensors, atomic) and
 records in ``config.json``'s metadata how it was trained (the run's resolved
 config, steps, wall time, throughput, machine) and, with ``--eval-dir``, the
-``results.json`` summaries of ``omg eval`` runs. The model card
+``results.json`` summaries of ``omg eval`` runs. ``--guidance`` stores the
+guidance scales the model was tuned for (``recommended_guidance``), which
+generation then uses by default. The model card
 (``MODEL_CARD.md`` next to this script) is copied in as ``README.md``.
 Fails, leaving the previous default untouched, when the result exceeds
 ``--max-mb``.
@@ -71,7 +73,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--base-run", type=Path, help="The run RUN was fine-tuned from (recorded with it).")
     parser.add_argument("--dest", type=Path, default=DEFAULT_DEST)
     parser.add_argument("--max-mb", type=float, default=20.0)
+    parser.add_argument(
+        "--guidance",
+        default="",
+        help="Recommended guidance, 'NAME=SCALE,...' (e.g. text=1.0): the default when a call gives none.",
+    )
     args = parser.parse_args(argv)
+    recommended = {}
+    for item in filter(None, (part.strip() for part in args.guidance.split(","))):
+        name, _, scale = item.partition("=")
+        try:
+            recommended[name.strip()] = float(scale)
+        except ValueError:
+            raise SystemExit(f"--guidance: expected NAME=SCALE, got {item!r}") from None
 
     from omg_core.model.pretrained import load_pretrained, save_pretrained
 
@@ -94,7 +108,14 @@ def main(argv: list[str] | None = None) -> int:
 
     staging = args.dest.parent / f".{args.dest.name}.ship"
     shutil.rmtree(staging, ignore_errors=True)
-    save_pretrained(model, staging, normalizer=normalizer, fps=checkpoint.fps, metadata=metadata)
+    save_pretrained(
+        model,
+        staging,
+        normalizer=normalizer,
+        fps=checkpoint.fps,
+        metadata=metadata,
+        recommended_guidance=recommended or dict(checkpoint.recommended_guidance),
+    )
     shutil.copyfile(HERE / "MODEL_CARD.md", staging / "README.md")
     size_mb = sum(p.stat().st_size for p in staging.rglob("*") if p.is_file()) / 1e6
     if size_mb > args.max_mb:

@@ -186,7 +186,8 @@ def generate(
         typer.Option(
             "--guidance",
             help="CFG: one global scale (2.5) or per-modality scales (text=3,audio=1.5). "
-            "Default: 2.5 for one modality, each modality's default for several.",
+            "Default: the model's recommended scales (config.json: recommended_guidance), else 2.5 for one "
+            "modality and each modality's default for several.",
         ),
     ] = None,
     seconds: Annotated[float, typer.Option("--seconds", min=1e-3, help="Duration to generate (s).")] = 2.0,
@@ -199,6 +200,15 @@ def generate(
     history: Annotated[
         Path | None,
         typer.Option("--history", help="Motion file to continue from (its last frames; default: standing)."),
+    ] = None,
+    seam_blend: Annotated[
+        int | None,
+        typer.Option(
+            "--seam-blend",
+            min=0,
+            help="Frames over which each plan's jump away from the motion it continues fades out "
+            "(0: raw plans; default: the pipeline's, 8).",
+        ),
     ] = None,
     device: Annotated[str, typer.Option("--device", help="torch device (cpu, cuda, cuda:1).")] = "cpu",
     bf16: Annotated[bool, typer.Option("--bf16", help="Run the denoiser steps in bfloat16.")] = False,
@@ -265,6 +275,7 @@ def generate(
         steps=steps,
         guidance=guidance,
         execute_seconds=execute_seconds,
+        seam_blend_frames=seam_blend,
         **modality_inputs,
     )
     written = None if out is None else motion.save(out, robot=pipe.robot)

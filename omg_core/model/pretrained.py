@@ -21,10 +21,10 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
@@ -67,7 +67,26 @@ class CheckpointConfig(BaseModel):
     modalities: list[AnyModalityConfig] = Field(default_factory=list)
     fps: float = Field(30.0, gt=0, description="Motion frame rate the model was trained at.")
     has_normalizer: bool = False
+    recommended_guidance: dict[str, Annotated[float, Field(ge=0.0, allow_inf_nan=False)]] = Field(
+        default_factory=dict,
+        description=(
+            "Guidance scales this model was tuned for, per modality. When a call gives no guidance they replace "
+            "the paper's defaults for the modalities named: the lone-modality scale (2.5) and, with several, "
+            "each modality's configured guidance_scale. Empty: the paper's defaults."
+        ),
+    )
     metadata: dict[str, Any] = Field(default_factory=dict, description="Free-form: training run, data, metrics.")
+
+    @model_validator(mode="after")
+    def _guidance_names_are_modalities(self) -> CheckpointConfig:
+        names = [config.kind for config in self.modalities]
+        unknown = [name for name in self.recommended_guidance if name not in names]
+        if unknown:
+            raise ValueError(
+                f"recommended_guidance names {', '.join(map(repr, unknown))}, not a modality of this checkpoint "
+                f"(it has: {', '.join(names) or 'none'})"
+            )
+        return self
 
 
 def _preset_of(config: MotionDiTConfig) -> str | None:
@@ -89,8 +108,13 @@ def save_pretrained(
     normalizer: Normalizer | None = None,
     fps: float = 30.0,
     metadata: dict[str, Any] | None = None,
+    recommended_guidance: dict[str, float] | None = None,
 ) -> Path:
-    """Write ``model`` (and its normalizer) as a checkpoint directory, atomically; returns its path."""
+    """Write ``model`` (and its normalizer) as a checkpoint directory, atomically; returns its path.
+
+    recommended_guidance: per-modality guidance scales the model was tuned for
+        (:attr:`CheckpointConfig.recommended_guidance`); generation uses them when a call gives none.
+    """
     target = Path(directory)
     config = CheckpointConfig(
         preset=_preset_of(model.config),
@@ -99,6 +123,7 @@ def save_pretrained(
         fps=fps,
         has_normalizer=normalizer is not None,
         metadata=metadata or {},
+        recommended_guidance=recommended_guidance or {},
     )
     target.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))

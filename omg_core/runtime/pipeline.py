@@ -60,6 +60,7 @@ from omg_core.runtime.streaming import (
     PlanContext,
     StreamChunk,
     Timeline,
+    blend_plan_start,
     describe_input,
     window_condition,
 )
@@ -67,12 +68,21 @@ from omg_core.runtime.streaming import (
 if TYPE_CHECKING:
     from omg_core.runtime.export import OnnxDenoiser
 
-__all__ = ["DEFAULT_MODEL_DIR", "OMG", "GeneratedMotion", "GuidanceSpec", "resolve_guidance"]
+__all__ = ["DEFAULT_MODEL_DIR", "DEFAULT_SEAM_BLEND_FRAMES", "OMG", "GeneratedMotion", "GuidanceSpec", "resolve_guidance"]
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "assets" / "models" / "default"
 """Where the small model shipped inside the package lives (``OMG.from_pretrained()`` loads it)."""
 
 GuidanceSpec = Guidance | float | int | str | Mapping[str, float] | None
+
+DEFAULT_SEAM_BLEND_FRAMES = 8
+"""Frames over which a plan's jump away from its history fades out (:func:`blend_plan_start`)."""
+
+
+def _check_seam_blend(frames: Any) -> int:
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
+        raise ConfigError(f"seam_blend_frames must be an int >= 0 (0: no blending), got {frames!r}")
+    return frames
 
 
 # --------------------------------------------------------------------------- results
@@ -159,33 +169,42 @@ def _parse_guidance_text(text: str) -> float | dict[str, float]:
 
 
 def resolve_guidance(
-    spec: GuidanceSpec, present: list[str], default_scales: Mapping[str, float], *, known: list[str] | None = None
+    spec: GuidanceSpec,
+    present: list[str],
+    default_scales: Mapping[str, float],
+    *,
+    known: list[str] | None = None,
+    recommended: Mapping[str, float] | None = None,
 ) -> Guidance:
     """The :class:`Guidance` for a plan whose conditions are ``present``.
 
     spec: None -> the paper's defaults: no CFG without modalities, one global scale
         (2.5) for a single modality, per-modality scales (each modality's configured
-        default, e.g. text 3.0 + audio 1.5) for several; a number -> one global scale;
+        default, e.g. text 3.0 + audio 1.5) for several; ``recommended`` scales (the
+        checkpoint's ``recommended_guidance``) replace both for the modalities they name;
+        a number -> one global scale;
         ``{name: scale}`` or ``"text=3,audio=1.5"`` -> per-modality branches (scales
         for modalities absent from this plan are ignored, the others fall back to
-        their defaults); a :class:`Guidance` as is.
+        their recommended or configured defaults); a :class:`Guidance` as is.
     known: modality names that may appear in a mapping (default: any).
     """
+    recommended = dict(recommended or {})
     if isinstance(spec, str):
         spec = _parse_guidance_text(spec)
     if isinstance(spec, Guidance):
         config = spec.config
         if isinstance(config, ModalityGuidanceConfig):
             return Guidance.per_modality(
-                {k: v for k, v in config.scales.items() if k in present}, {**default_scales, **config.default_scales}
+                {k: v for k, v in config.scales.items() if k in present},
+                {**default_scales, **recommended, **config.default_scales},
             )
         return spec
     if spec is None:
         if not present:
             return Guidance.none()
         if len(present) == 1:
-            return Guidance.global_scale(DEFAULT_GUIDANCE_SCALE)
-        return Guidance.from_modality_defaults(default_scales)
+            return Guidance.global_scale(recommended.get(present[0], DEFAULT_GUIDANCE_SCALE))
+        return Guidance.from_modality_defaults({**default_scales, **recommended})
     if isinstance(spec, bool):
         raise ConfigError(f"guidance: expected a number, a {{modality: scale}} mapping or a Guidance, got {spec!r}")
     if isinstance(spec, (int, float)):
@@ -200,7 +219,9 @@ def resolve_guidance(
                     f"guidance names {', '.join(map(repr, unknown))}, which {'is' if len(unknown) == 1 else 'are'} "
                     f"not a modality of this model (it has: {', '.join(known) or 'none'})"
                 )
-        return Guidance.per_modality({k: float(v) for k, v in spec.items() if k in present}, default_scales)
+        return Guidance.per_modality(
+            {k: float(v) for k, v in spec.items() if k in present}, {**default_scales, **recommended}
+        )
     raise ConfigError(
         f"guidance: expected None, a number, a {{modality: scale}} mapping, 'text=3,audio=1.5' or a Guidance, "
         f"got {type(spec).__name__}"
@@ -253,6 +274,7 @@ class OMG:
         acceleration: AccelerationConfig | None = None,
         robot: G1 | None = None,
         onnx: str | os.PathLike | OnnxDenoiser | None = None,
+        seam_blend_frames: int = DEFAULT_SEAM_BLEND_FRAMES,
     ) -> None:
         if not isinstance(model, OMGDenoiser):
             raise ConfigError(f"OMG needs an OMGDenoiser, got {type(model).__name__}")
@@ -271,6 +293,7 @@ class OMG:
             from omg_core.runtime.export import OnnxDenoiser
 
             self.onnx = onnx if isinstance(onnx, OnnxDenoiser) else OnnxDenoiser(onnx)
+        self.seam_blend_frames = _check_seam_blend(seam_blend_frames)
         self._samplers: dict[AccelerationConfig, GuidedSampler] = {}
 
     @classmethod
@@ -283,6 +306,7 @@ class OMG:
         acceleration: AccelerationConfig | None = None,
         robot: G1 | str | os.PathLike | None = None,
         onnx: str | os.PathLike | None = None,
+        seam_blend_frames: int = DEFAULT_SEAM_BLEND_FRAMES,
     ) -> OMG:
         """Load a checkpoint directory or Hugging Face hub id (None: the model shipped in the package).
 
@@ -290,6 +314,8 @@ class OMG:
             precision (conditions are always encoded in fp32). Overrides ``acceleration.precision``.
         robot: the G1 description used for FK and decoding (a :class:`G1`, an MJCF path, or None).
         onnx: an ONNX export of this checkpoint to run the denoiser steps in ONNX Runtime.
+        seam_blend_frames: every plan's jump away from its history fades out over this
+            many frames (:func:`~omg_core.runtime.streaming.blend_plan_start`; 0: raw plans).
         """
         from omg_core.model.pretrained import load_pretrained
 
@@ -318,6 +344,7 @@ class OMG:
             acceleration=acceleration,
             robot=g1,
             onnx=onnx,
+            seam_blend_frames=seam_blend_frames,
         )
 
     # ------------------------------------------------------------------ properties
@@ -351,7 +378,13 @@ class OMG:
         return sampler
 
     def default_guidance_scales(self) -> dict[str, float]:
+        """Each modality's configured scale (its branch's weight when several guide a plan)."""
         return {name: float(config.guidance_scale) for name, config in self.model.modality_configs.items()}
+
+    @property
+    def recommended_guidance(self) -> dict[str, float]:
+        """The scales the checkpoint was tuned for (``config.json: recommended_guidance``); {}: the paper's."""
+        return {} if self.config is None else dict(self.config.recommended_guidance)
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -359,6 +392,7 @@ class OMG:
             "preset": None if self.config is None else self.config.preset,
             "modalities": self.modalities,
             "trained_with_omg": None if self.config is None else self.config.omg_version,
+            "recommended_guidance": self.recommended_guidance,
             "parameters": self.model.num_parameters(),
         }
 
@@ -400,10 +434,14 @@ class OMG:
             array = np.concatenate([pad, array], axis=0)
         return array[-length:]
 
+    def history_features(self, history_qpos: np.ndarray) -> torch.Tensor:
+        """(L, 36) world qpos -> (L, 125) float64 canonical features relative to its last frame."""
+        qpos = torch.from_numpy(np.ascontiguousarray(history_qpos, dtype=np.float64))
+        return features.encode(qpos, anchor=-1, g1=self.robot)
+
     def encode_history(self, history_qpos: np.ndarray) -> torch.Tensor:
         """(L, 36) world qpos -> [1, L, 125] normalized features relative to its last frame."""
-        qpos = torch.from_numpy(np.ascontiguousarray(history_qpos, dtype=np.float64))
-        raw = features.encode(qpos, anchor=-1, g1=self.robot).float()  # (L, 125)
+        raw = self.history_features(history_qpos).float()  # (L, 125)
         return self.normalizer.normalize(raw.to(self.device))[None]  # (L,125) -> [1,L,125]
 
     # ------------------------------------------------------------------ inputs
@@ -440,6 +478,7 @@ class OMG:
         steps: int,
         guidance: GuidanceSpec,
         acceleration: AccelerationConfig | None,
+        seam_blend_frames: int,
     ) -> _Plan:
         begin = time.perf_counter()
         fps, horizon = self.fps, self.horizon
@@ -474,12 +513,21 @@ class OMG:
             if condition is not None:
                 conditions[name] = condition
         present = [name for name in conditions if name != HISTORY_KEY]
-        resolved = resolve_guidance(guidance, present, self.default_guidance_scales(), known=self.modalities)
+        resolved = resolve_guidance(
+            guidance,
+            present,
+            self.default_guidance_scales(),
+            known=self.modalities,
+            recommended=self.recommended_guidance,
+        )
         result = self.sampler(acceleration).sample(
             conditions, guidance=resolved, num_inference_steps=steps, generator=generator
         )
         x0 = result.x0[0]  # [1,H,F] -> [H,F] normalized
         raw = self.normalizer.denormalize(x0).double().cpu()
+        if seam_blend_frames:
+            raw = blend_plan_start(raw, self.history_features(history_qpos), seam_blend_frames)
+            x0 = self.normalizer.normalize(raw.to(device=x0.device, dtype=x0.dtype))
         qpos = features.decode(raw, torch.from_numpy(anchor)).numpy()  # (H, 36) world frame
         return _Plan(
             qpos=qpos,
@@ -507,6 +555,7 @@ class OMG:
         closed_loop: bool = False,
         tracker: str = "pd",
         acceleration: AccelerationConfig | None = None,
+        seam_blend_frames: int | None = None,
     ) -> Iterator[StreamChunk]:
         """Online replanning: plan ``plan_seconds``, execute the first ``execute_seconds``, replan; yields chunks.
 
@@ -517,7 +566,9 @@ class OMG:
         closed_loop: execute each chunk in MuJoCo with ``tracker`` and replan from the
             executed state instead of the planned one. Each chunk's simulation starts
             from the last executed pose with the velocity implied by the plan's first frame.
+        seam_blend_frames: override the pipeline's ``seam_blend_frames`` (0: raw plans).
         """
+        blend = self.seam_blend_frames if seam_blend_frames is None else _check_seam_blend(seam_blend_frames)
         timeline = Timeline.coerce(conditions)
         self._check_modalities(timeline.modalities, "stream(conditions=...)")
         if isinstance(guidance, (Mapping, str)):
@@ -555,6 +606,7 @@ class OMG:
             closed_loop=closed_loop,
             tracker=tracker,
             acceleration=acceleration,
+            seam_blend_frames=blend,
         )
 
     def _stream_chunks(
@@ -571,6 +623,7 @@ class OMG:
         closed_loop: bool,
         tracker: str,
         acceleration: AccelerationConfig | None,
+        seam_blend_frames: int,
     ) -> Iterator[StreamChunk]:
         fps = self.fps
         generator = torch.Generator().manual_seed(int(seed))
@@ -591,6 +644,7 @@ class OMG:
                 steps=steps,
                 guidance=guidance,
                 acceleration=acceleration,
+                seam_blend_frames=seam_blend_frames,
             )
             count = execute_frames if total_frames is None else min(execute_frames, total_frames - frame)
             executed = plan.qpos[:count]
@@ -634,6 +688,7 @@ class OMG:
         execute_seconds: float | None = None,
         closed_loop: bool = False,
         acceleration: AccelerationConfig | None = None,
+        seam_blend_frames: int | None = None,
         **modality_inputs: Any,
     ) -> GeneratedMotion:
         """Generate ``seconds`` of motion conditioned on ``modality_inputs`` (keyword = modality name).
@@ -644,6 +699,7 @@ class OMG:
             before replanning (default: the whole horizon).
         closed_loop: execute every plan in MuJoCo and continue from the executed state;
             ``qpos`` is then the executed motion (``features`` stay the plans').
+        seam_blend_frames: override the pipeline's ``seam_blend_frames`` (0: raw plans).
         """
         inputs = {name: value for name, value in modality_inputs.items() if value is not None}
         self._check_modalities(list(inputs), "generate()")
@@ -674,6 +730,7 @@ class OMG:
                 guidance=guidance,
                 closed_loop=closed_loop,
                 acceleration=acceleration,
+                seam_blend_frames=seam_blend_frames,
             )
         )
         elapsed = time.perf_counter() - begin
@@ -694,6 +751,7 @@ class OMG:
             "history": "stand_qpos" if history is None else f"given ({self.prepare_history(history).shape[0]} frames)",
             "closed_loop": bool(closed_loop),
             "acceleration": self.sampler(acc).describe(),
+            "seam_blend_frames": self.seam_blend_frames if seam_blend_frames is None else int(seam_blend_frames),
             "plans": [
                 {
                     "start_frame": chunk.start_frame,

@@ -27,8 +27,9 @@ How a raw input is moved to an offset and put in the plan's anchor frame
    preprocessed from its start over ``offset + n`` frames and sliced, which is
    exact for inputs that are plain per-frame sequences.
 
-:func:`transition_report` measures how smooth the result is where conditions
-switch and where plans join.
+:func:`blend_plan_start` removes the jump where a new plan joins the history it
+was planned from, and :func:`transition_report` measures how smooth the result
+is where conditions switch and where plans join.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ __all__ = [
     "Segment",
     "StreamChunk",
     "Timeline",
+    "blend_plan_start",
     "describe_input",
     "joint_jerk",
     "transition_report",
@@ -403,6 +405,35 @@ class StreamChunk:
 
 
 # --------------------------------------------------------------------------- smoothness
+
+
+def blend_plan_start(plan: torch.Tensor, history: torch.Tensor, frames: int) -> torch.Tensor:
+    """Join a plan to its history without a jump: the start offset decays linearly over ``frames`` frames.
+
+    plan: [H, F] canonical features of the new plan; history: [L, F] the history it
+    was planned from, in the same anchor frame (its last frame is the anchor).
+    The frame that continues the history is its constant-velocity extrapolation
+    ``h[-1] + (h[-1] - h[-2])``; the plan's first frame is moved there and the
+    correction fades out, ``plan[i] += (1 - i / frames) * offset`` for ``i < frames``.
+    Sampled plans start up to several times farther from the history than real
+    motion moves in a frame (at 0.5 s replanning such jumps are most of the
+    motion's jerk); past ``frames`` the plan is unchanged. ``frames=0``: as is.
+    """
+    if frames < 0:
+        raise ConfigError(f"seam_blend_frames must be >= 0, got {frames}")
+    if frames == 0 or plan.shape[0] == 0:
+        return plan
+    if plan.ndim != 2 or history.ndim != 2 or plan.shape[1] != history.shape[1]:
+        raise ConfigError(
+            f"blend_plan_start: expected plan [H, F] and history [L, F], got {list(plan.shape)} and {list(history.shape)}"
+        )
+    last = history[-1]
+    expected = last + (last - history[-2]) if history.shape[0] >= 2 else last
+    count = min(frames, plan.shape[0])
+    weights = 1.0 - torch.arange(count, dtype=plan.dtype, device=plan.device) / frames  # [count]: 1 ... 1/frames
+    out = plan.clone()
+    out[:count] += weights[:, None] * (expected - plan[0])  # [count,1] x [F] -> [count,F]
+    return out
 
 
 def joint_jerk(qpos: np.ndarray, fps: float) -> np.ndarray:
