@@ -53,3 +53,28 @@ def test_from_pretrained_without_a_path_generates_upright_finite_motion():
     assert qpos.shape == (60, 36) and np.isfinite(qpos).all()
     pelvis_height = G1.load().fk(torch.as_tensor(qpos, dtype=torch.float64))[:, 0, 2]  # (60,)
     assert float(pelvis_height.min()) > 0.5
+
+
+def test_openings_oversampling_reaches_the_requested_share():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments" / "default_model"))
+    from openings import opening_windows, oversampled
+
+    class Windows:  # 4 clips of 100 windows each; WindowDataset.locate's (clip, start, segment) contract
+        def __len__(self) -> int:
+            return 400
+
+        def locate(self, indices):
+            indices = np.asarray(indices)
+            return indices // 100, indices % 100, indices // 100
+
+    windows = Windows()
+    openings = opening_windows(windows, 10)
+    assert openings.tolist() == [clip * 100 + start for clip in range(4) for start in range(10)]
+    indices, summary = oversampled(windows, 10, 0.25)
+    assert sorted(set(indices)) == list(range(400))  # every window is still drawn
+    assert summary["opening_windows"] == 40 and summary["repeats"] == 3
+    share = sum(1 for i in indices if i % 100 < 10) / len(indices)
+    assert share == pytest.approx(summary["opening_share"]) and abs(share - 0.25) < 0.02
