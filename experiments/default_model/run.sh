@@ -14,12 +14,21 @@ omg finetune --modality text --from "$WORK/default-run" --data "$WORK/dataset" -
     --batch-size 64 --lr 2e-4 --set lr_schedule.warmup_steps=50 --set lr_schedule.min_lr=1e-5 --set ema.enabled=true \
     --set ema.decay=0.999 --set history_noise=0.3 --set checkpoint.every=250 --set checkpoint.keep_last=2 \
     --set validation.every=500 --set validation.max_batches=8 --json
-# 3. evaluate on the held-out clips (val split): 2 s reconstruction vs the repeat-last-frame baseline, 30 s rollouts
-omg eval --model "$WORK/hn-run" --data "$WORK/dataset" --task human_ref --num-samples 64 --out "$WORK/eval-hr" --json
-omg eval --model "$WORK/hn-run" --data "$WORK/dataset" --task text --num-samples 64 --out "$WORK/eval-text" --json
-omg eval --model "$WORK/hn-run" --data "$WORK/dataset" --task rollout --num-samples 8 --out "$WORK/eval-roll" --json
-omg eval --model "$WORK/hn-run" --data "$WORK/dataset" --task rollout --num-samples 8 --execute-seconds 2.0 \
-    --no-sim --out "$WORK/eval-roll2" --json
+# 2c. continue it with the clips' openings oversampled (25 % of samples), so that the caption matters
+python "$HERE/openings.py" --base "$WORK/hn-run" --data "$WORK/dataset" --out "$WORK/op-run" --steps 2500
+# 3. stage it with its recommended guidance (text 1.0: no CFG; 2.5 drifts in long rollouts), then evaluate it
+#    on the held-out clips (val split) exactly as `omg generate` runs it: 2 s reconstruction vs the
+#    repeat-last-frame baseline, 30 s rollouts, and whether the caption is followed from rest
+python "$HERE/ship.py" "$WORK/op-run" --guidance text=1.0 --dest "$WORK/op-ship"
+omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task human_ref --num-samples 64 --out "$WORK/ev-hr" --json
+omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task text --num-samples 64 --out "$WORK/ev-text" --json
+omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task rollout --num-samples 8 --execute-seconds 0.5 \
+    --no-sim --out "$WORK/ev-roll" --json
+omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task rollout --num-samples 8 --execute-seconds 2.0 \
+    --no-sim --out "$WORK/ev-roll2" --json
+python "$HERE/text_openings.py" --model "$WORK/op-ship" --data "$WORK/dataset" --split train --json
+python "$HERE/text_openings.py" --model "$WORK/op-ship" --data "$WORK/dataset" --split val --json
 # 4. copy it into the package (fails over 20 MB)
-python "$HERE/ship.py" "$WORK/hn-run" --base-run "$WORK/default-run" --eval-dir "$WORK/eval-hr" --eval-dir "$WORK/eval-text" \
-    --eval-dir "$WORK/eval-roll" --eval-dir "$WORK/eval-roll2"
+python "$HERE/ship.py" "$WORK/op-run" --guidance text=1.0 --base-run "$WORK/hn-run" --eval-dir "$WORK/ev-hr" \
+    --eval-dir "$WORK/ev-text" --eval-dir "$WORK/ev-roll" --eval-dir "$WORK/ev-roll2"
+# The shipped default model (omg_core/assets/models/default): see experiments/default_model/MODEL_CARD.md.
