@@ -25,14 +25,14 @@ from pathlib import Path
 import numpy as np
 
 
-def opening_windows(dataset, opening_frames: int) -> np.ndarray:  # noqa: ANN001 - a WindowDataset
+def opening_windows(dataset, opening_frames: int) -> np.ndarray:  # dataset: a WindowDataset
     """Indices of the windows whose first history frame lies in the first ``opening_frames`` of its clip."""
     indices = np.arange(len(dataset), dtype=np.int64)
     _, start, _ = dataset.locate(indices)
     return indices[start < opening_frames]
 
 
-def oversampled(dataset, opening_frames: int, share: float) -> tuple[list[int], dict[str, float]]:  # noqa: ANN001
+def oversampled(dataset, opening_frames: int, share: float) -> tuple[list[int], dict[str, float]]:
     """All window indices, with the openings repeated so that they are about ``share`` of the list."""
     openings = opening_windows(dataset, opening_frames)
     total = len(dataset)
