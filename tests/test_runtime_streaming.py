@@ -20,6 +20,7 @@ from omg_core.runtime.streaming import (
     Segment,
     Timeline,
     blend_plan_start,
+    ensemble_plans,
     joint_jerk,
     transition_report,
     window_condition,
@@ -269,8 +270,9 @@ def test_seam_blending_removes_the_jump_where_plans_join(pipe):
             inside.append(np.abs(np.diff(chunk.executed_qpos[:, 7:], n=2, axis=0)).mean())
         return float(np.mean(jumps)), float(np.mean(inside))
 
-    raw = list(pipe.stream(conditions={"tag": "walk"}, seconds=2.0, steps=STEPS, seed=2, seam_blend_frames=0))
-    blended = list(pipe.stream(conditions={"tag": "walk"}, seconds=2.0, steps=STEPS, seed=2))
+    alone = dict(conditions={"tag": "walk"}, seconds=2.0, steps=STEPS, seed=2, ensemble_decay=float("inf"))
+    raw = list(pipe.stream(**alone, seam_blend_frames=0))  # each chunk its own plan: blending alone is tested
+    blended = list(pipe.stream(**alone))
     assert pipe.seam_blend_frames == 8
     raw_jump, raw_inside = seam_jumps(raw)
     blended_jump, _ = seam_jumps(blended)
@@ -286,6 +288,58 @@ def test_seam_blending_removes_the_jump_where_plans_join(pipe):
     assert motion.meta["seam_blend_frames"] == 3
     with pytest.raises(ConfigError, match="seam_blend_frames must be an int >= 0"):
         pipe.generate(tag="walk", seconds=1.0, steps=STEPS, seam_blend_frames=-2)
+
+
+def test_ensemble_plans_weights_overlapping_plans_by_age():
+    def plan(value: float, yaw: float) -> np.ndarray:
+        qpos = np.zeros((60, 36))
+        qpos[:, 7:] = value
+        qpos[:, 3], qpos[:, 6] = np.cos(yaw / 2), np.sin(yaw / 2)  # a yaw about +z
+        return qpos
+
+    old, new = plan(1.0, 0.0), plan(0.0, 0.2)
+    out = ensemble_plans([(0, old), (15, new)], 15, 15, decay=0.5, step_frames=15)
+    w_old = np.exp(-0.5) / (1 + np.exp(-0.5))  # the older plan replanned once ago
+    np.testing.assert_allclose(out[:, 7:], w_old)
+    np.testing.assert_allclose(np.linalg.norm(out[:, 3:7], axis=1), 1.0)
+    yaw = 2 * np.arctan2(out[0, 6], out[0, 3])
+    assert 0.0 < yaw < 0.2 and yaw == pytest.approx(0.2 * (1 - w_old), rel=0.01)
+    # a sign-flipped quaternion is the same rotation and averages as one
+    flipped = new.copy()
+    flipped[:, 3:7] *= -1
+    np.testing.assert_allclose(np.abs(ensemble_plans([(0, old), (15, flipped)], 15, 5, decay=0.5, step_frames=15)),
+                               np.abs(out[:5]), atol=1e-12)
+    # frames only the newest plan covers, decay inf, and bad arguments
+    np.testing.assert_array_equal(ensemble_plans([(0, old), (15, new)], 60, 15, decay=0.5, step_frames=15), new[45:60])
+    np.testing.assert_array_equal(ensemble_plans([(0, old), (15, new)], 15, 15, decay=np.inf, step_frames=15), new[:15])
+    with pytest.raises(ConfigError, match="ensemble_decay must be >= 0"):
+        ensemble_plans([(0, old)], 0, 5, decay=-1.0, step_frames=15)
+    with pytest.raises(ConfigError, match="not all in the newest plan"):
+        ensemble_plans([(0, old)], 50, 15, decay=0.5, step_frames=15)
+
+
+def test_stream_ensembles_overlapping_plans(pipe):
+    kwargs = dict(conditions={"tag": "walk"}, seconds=2.0, steps=STEPS, seed=3)
+    newest = list(pipe.stream(**kwargs, ensemble_decay=float("inf")))
+    ensembled = list(pipe.stream(**kwargs))
+    assert pipe.ensemble_decay == 0.5
+    for chunk in newest:  # without ensembling every chunk executes its own plan
+        np.testing.assert_array_equal(chunk.executed_qpos, chunk.planned_qpos[:15])
+    np.testing.assert_array_equal(ensembled[0].executed_qpos, ensembled[0].planned_qpos[:15])  # one plan yet
+    later = ensembled[2]  # covered by the plans made at frames 0, 15 and 30
+    assert not np.allclose(later.executed_qpos, later.planned_qpos[:15], atol=1e-6)
+    weights = np.exp(-0.5 * np.array([2.0, 1.0, 0.0]))
+    expected = sum(w * c.planned_qpos[30 - c.start_frame: 45 - c.start_frame, 7:]
+                   for w, c in zip(weights, ensembled[:3])) / weights.sum()
+    np.testing.assert_allclose(later.executed_qpos[:, 7:], expected, atol=1e-5)
+    # plans that do not overlap (the whole plan executed) are not averaged
+    whole = pipe.generate(tag="walk", seconds=4.0, steps=STEPS, seed=3)
+    assert whole.meta["ensemble_decay"] == 0.5
+    np.testing.assert_array_equal(
+        whole.qpos, pipe.generate(tag="walk", seconds=4.0, steps=STEPS, seed=3, ensemble_decay=float("inf")).qpos
+    )
+    with pytest.raises(ConfigError, match="ensemble_decay must be a number >= 0"):
+        pipe.generate(tag="walk", seconds=1.0, steps=STEPS, ensemble_decay=-0.1)
 
 
 # --------------------------------------------------------------------------- smoothness

@@ -210,6 +210,15 @@ def generate(
             "(0: raw plans; default: the pipeline's, 8).",
         ),
     ] = None,
+    ensemble_decay: Annotated[
+        float | None,
+        typer.Option(
+            "--ensemble-decay",
+            min=0.0,
+            help="With --execute-seconds shorter than a plan: each executed frame averages the plans covering it, "
+            "weighted exp(-decay x replans ago) (inf: the newest plan only; default: the pipeline's, 0.5).",
+        ),
+    ] = None,
     device: Annotated[str, typer.Option("--device", help="torch device (cpu, cuda, cuda:1).")] = "cpu",
     bf16: Annotated[bool, typer.Option("--bf16", help="Run the denoiser steps in bfloat16.")] = False,
     dit_cache: Annotated[
@@ -276,6 +285,7 @@ def generate(
         guidance=guidance,
         execute_seconds=execute_seconds,
         seam_blend_frames=seam_blend,
+        ensemble_decay=ensemble_decay,
         **modality_inputs,
     )
     written = None if out is None else motion.save(out, robot=pipe.robot)

@@ -62,13 +62,14 @@ from omg_core.runtime.streaming import (
     Timeline,
     blend_plan_start,
     describe_input,
+    ensemble_plans,
     window_condition,
 )
 
 if TYPE_CHECKING:
     from omg_core.runtime.export import OnnxDenoiser
 
-__all__ = ["DEFAULT_MODEL_DIR", "DEFAULT_SEAM_BLEND_FRAMES", "OMG", "GeneratedMotion", "GuidanceSpec", "resolve_guidance"]
+__all__ = ["DEFAULT_ENSEMBLE_DECAY", "DEFAULT_MODEL_DIR", "DEFAULT_SEAM_BLEND_FRAMES", "OMG", "GeneratedMotion", "GuidanceSpec", "resolve_guidance"]
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "assets" / "models" / "default"
 """Where the small model shipped inside the package lives (``OMG.from_pretrained()`` loads it)."""
@@ -77,6 +78,16 @@ GuidanceSpec = Guidance | float | int | str | Mapping[str, float] | None
 
 DEFAULT_SEAM_BLEND_FRAMES = 8
 """Frames over which a plan's jump away from its history fades out (:func:`blend_plan_start`)."""
+
+
+DEFAULT_ENSEMBLE_DECAY = 0.5
+"""Weight decay per replan of overlapping plans' frames (:func:`ensemble_plans`); inf: the newest plan only."""
+
+
+def _check_ensemble_decay(decay: Any) -> float:
+    if isinstance(decay, bool) or not isinstance(decay, (int, float)) or not decay >= 0:
+        raise ConfigError(f"ensemble_decay must be a number >= 0 (inf: the newest plan only), got {decay!r}")
+    return float(decay)
 
 
 def _check_seam_blend(frames: Any) -> int:
@@ -275,6 +286,7 @@ class OMG:
         robot: G1 | None = None,
         onnx: str | os.PathLike | OnnxDenoiser | None = None,
         seam_blend_frames: int = DEFAULT_SEAM_BLEND_FRAMES,
+        ensemble_decay: float = DEFAULT_ENSEMBLE_DECAY,
     ) -> None:
         if not isinstance(model, OMGDenoiser):
             raise ConfigError(f"OMG needs an OMGDenoiser, got {type(model).__name__}")
@@ -294,6 +306,7 @@ class OMG:
 
             self.onnx = onnx if isinstance(onnx, OnnxDenoiser) else OnnxDenoiser(onnx)
         self.seam_blend_frames = _check_seam_blend(seam_blend_frames)
+        self.ensemble_decay = _check_ensemble_decay(ensemble_decay)
         self._samplers: dict[AccelerationConfig, GuidedSampler] = {}
 
     @classmethod
@@ -307,6 +320,7 @@ class OMG:
         robot: G1 | str | os.PathLike | None = None,
         onnx: str | os.PathLike | None = None,
         seam_blend_frames: int = DEFAULT_SEAM_BLEND_FRAMES,
+        ensemble_decay: float = DEFAULT_ENSEMBLE_DECAY,
     ) -> OMG:
         """Load a checkpoint directory or Hugging Face hub id (None: the model shipped in the package).
 
@@ -316,6 +330,9 @@ class OMG:
         onnx: an ONNX export of this checkpoint to run the denoiser steps in ONNX Runtime.
         seam_blend_frames: every plan's jump away from its history fades out over this
             many frames (:func:`~omg_core.runtime.streaming.blend_plan_start`; 0: raw plans).
+        ensemble_decay: when plans overlap (executing less than a plan), each executed
+            frame averages the plans that cover it, weighted ``exp(-decay * replans ago)``
+            (:func:`~omg_core.runtime.streaming.ensemble_plans`; inf: the newest plan only).
         """
         from omg_core.model.pretrained import load_pretrained
 
@@ -345,6 +362,7 @@ class OMG:
             robot=g1,
             onnx=onnx,
             seam_blend_frames=seam_blend_frames,
+            ensemble_decay=ensemble_decay,
         )
 
     # ------------------------------------------------------------------ properties
@@ -556,6 +574,7 @@ class OMG:
         tracker: str = "pd",
         acceleration: AccelerationConfig | None = None,
         seam_blend_frames: int | None = None,
+        ensemble_decay: float | None = None,
     ) -> Iterator[StreamChunk]:
         """Online replanning: plan ``plan_seconds``, execute the first ``execute_seconds``, replan; yields chunks.
 
@@ -567,8 +586,10 @@ class OMG:
             executed state instead of the planned one. Each chunk's simulation starts
             from the last executed pose with the velocity implied by the plan's first frame.
         seam_blend_frames: override the pipeline's ``seam_blend_frames`` (0: raw plans).
+        ensemble_decay: override the pipeline's ``ensemble_decay`` (inf: the newest plan only).
         """
         blend = self.seam_blend_frames if seam_blend_frames is None else _check_seam_blend(seam_blend_frames)
+        decay = self.ensemble_decay if ensemble_decay is None else _check_ensemble_decay(ensemble_decay)
         timeline = Timeline.coerce(conditions)
         self._check_modalities(timeline.modalities, "stream(conditions=...)")
         if isinstance(guidance, (Mapping, str)):
@@ -607,6 +628,7 @@ class OMG:
             tracker=tracker,
             acceleration=acceleration,
             seam_blend_frames=blend,
+            ensemble_decay=decay,
         )
 
     def _stream_chunks(
@@ -624,6 +646,7 @@ class OMG:
         tracker: str,
         acceleration: AccelerationConfig | None,
         seam_blend_frames: int,
+        ensemble_decay: float,
     ) -> Iterator[StreamChunk]:
         fps = self.fps
         generator = torch.Generator().manual_seed(int(seed))
@@ -634,6 +657,7 @@ class OMG:
             executor = Executor(self.robot, ExecutorConfig(ground_offset="none"))
 
         frame, index = 0, 0
+        plans: list[tuple[int, np.ndarray]] = []  # (start frame, planned qpos) of plans still covering what comes
         while total_frames is None or frame < total_frames:
             plan = self._plan(
                 history_qpos,
@@ -647,7 +671,11 @@ class OMG:
                 seam_blend_frames=seam_blend_frames,
             )
             count = execute_frames if total_frames is None else min(execute_frames, total_frames - frame)
-            executed = plan.qpos[:count]
+            plans = [(b, q) for b, q in plans if b + q.shape[0] > frame] + [(frame, plan.qpos[:plan_frames])]
+            if len(plans) > 1 and math.isfinite(ensemble_decay):
+                executed = ensemble_plans(plans, frame, count, decay=ensemble_decay, step_frames=execute_frames)
+            else:
+                executed = plan.qpos[:count]
             sim_summary = None
             if executor is not None:
                 reference = np.concatenate([history_qpos[-1:], executed], axis=0)  # (count+1, 36)
@@ -689,6 +717,7 @@ class OMG:
         closed_loop: bool = False,
         acceleration: AccelerationConfig | None = None,
         seam_blend_frames: int | None = None,
+        ensemble_decay: float | None = None,
         **modality_inputs: Any,
     ) -> GeneratedMotion:
         """Generate ``seconds`` of motion conditioned on ``modality_inputs`` (keyword = modality name).
@@ -700,6 +729,8 @@ class OMG:
         closed_loop: execute every plan in MuJoCo and continue from the executed state;
             ``qpos`` is then the executed motion (``features`` stay the plans').
         seam_blend_frames: override the pipeline's ``seam_blend_frames`` (0: raw plans).
+        ensemble_decay: override the pipeline's ``ensemble_decay`` (plans overlap only with
+            ``execute_seconds`` shorter than the horizon).
         """
         inputs = {name: value for name, value in modality_inputs.items() if value is not None}
         self._check_modalities(list(inputs), "generate()")
@@ -731,6 +762,7 @@ class OMG:
                 closed_loop=closed_loop,
                 acceleration=acceleration,
                 seam_blend_frames=seam_blend_frames,
+                ensemble_decay=ensemble_decay,
             )
         )
         elapsed = time.perf_counter() - begin
@@ -752,6 +784,7 @@ class OMG:
             "closed_loop": bool(closed_loop),
             "acceleration": self.sampler(acc).describe(),
             "seam_blend_frames": self.seam_blend_frames if seam_blend_frames is None else int(seam_blend_frames),
+            "ensemble_decay": self.ensemble_decay if ensemble_decay is None else float(ensemble_decay),
             "plans": [
                 {
                     "start_frame": chunk.start_frame,

@@ -56,6 +56,7 @@ __all__ = [
     "Timeline",
     "blend_plan_start",
     "describe_input",
+    "ensemble_plans",
     "joint_jerk",
     "transition_report",
     "window_condition",
@@ -433,6 +434,42 @@ def blend_plan_start(plan: torch.Tensor, history: torch.Tensor, frames: int) -> 
     weights = 1.0 - torch.arange(count, dtype=plan.dtype, device=plan.device) / frames  # [count]: 1 ... 1/frames
     out = plan.clone()
     out[:count] += weights[:, None] * (expected - plan[0])  # [count,1] x [F] -> [count,F]
+    return out
+
+
+def ensemble_plans(
+    plans: Sequence[tuple[int, np.ndarray]], start: int, count: int, *, decay: float, step_frames: int
+) -> np.ndarray:
+    """Temporal ensembling of overlapping plans (as ACT does for action chunks): ``(count, 36)`` frames from ``start``.
+
+    plans: ``(start_frame, qpos (H, 36))`` of the plans made so far, the newest last;
+    frame ``f`` is the weighted mean of every plan's frame ``f`` that covers it, a
+    plan ``a`` replans old (``a = (newest_start - its_start) / step_frames``) weighing
+    ``exp(-decay * a)``: positions and joints linearly, root quaternions (wxyz) by the
+    normalized weighted sum after aligning their signs with the newest plan's.
+    With replanning every 0.5 s only the first quarter of each 2 s plan is ever
+    executed, so a plan's intent (bend down, then come back up) is lost when its
+    successors each execute only their own first part; averaging keeps it.
+    ``decay=inf``: the newest plan only.
+    """
+    if not plans:
+        raise ConfigError("ensemble_plans: no plans")
+    if not decay >= 0:
+        raise ConfigError(f"ensemble_decay must be >= 0 (inf: the newest plan only), got {decay}")
+    newest_start, newest = plans[-1]
+    if start < newest_start or start + count > newest_start + newest.shape[0]:
+        raise ConfigError(f"ensemble_plans: frames {start}..{start + count} are not all in the newest plan")
+    out = np.empty((count, newest.shape[1]), dtype=np.float64)
+    for row, frame in enumerate(range(start, start + count)):
+        covering = [(begin, qpos[frame - begin]) for begin, qpos in plans if 0 <= frame - begin < qpos.shape[0]]
+        ages = np.array([(newest_start - begin) / step_frames for begin, _ in covering])
+        weights = np.exp(-decay * ages) if math.isfinite(decay) else (ages == 0).astype(np.float64)
+        weights = weights / weights.sum()
+        frames = np.stack([qpos for _, qpos in covering]).astype(np.float64)  # (P, 36)
+        out[row] = weights @ frames
+        quats = frames[:, 3:7] * np.where(frames[:, 3:7] @ frames[-1, 3:7] < 0, -1.0, 1.0)[:, None]
+        mean = weights @ quats
+        out[row, 3:7] = mean / np.linalg.norm(mean)
     return out
 
 
