@@ -23,12 +23,12 @@ python "$HERE/ship.py" "$WORK/op-run" --guidance text=1.0 --dest "$WORK/op-ship"
 omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task human_ref --num-samples 64 --out "$WORK/ev-hr" --json
 omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task text --num-samples 64 --out "$WORK/ev-text" --json
 omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task rollout --num-samples 8 --execute-seconds 0.5 \
-    --no-sim --out "$WORK/ev-roll" --json
+    --no-sim --out "$WORK/ev-roll-ens" --json
 omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task rollout --num-samples 8 --execute-seconds 2.0 \
     --no-sim --out "$WORK/ev-roll2" --json
 python "$HERE/text_openings.py" --model "$WORK/op-ship" --data "$WORK/dataset" --split train --json
 python "$HERE/text_openings.py" --model "$WORK/op-ship" --data "$WORK/dataset" --split val --json
 # 4. copy it into the package (fails over 20 MB)
 python "$HERE/ship.py" "$WORK/op-run" --guidance text=1.0 --base-run "$WORK/hn-run" --eval-dir "$WORK/ev-hr" \
-    --eval-dir "$WORK/ev-text" --eval-dir "$WORK/ev-roll" --eval-dir "$WORK/ev-roll2"
+    --eval-dir "$WORK/ev-text" --eval-dir "$WORK/ev-roll-ens" --eval-dir "$WORK/ev-roll2"
 # The shipped default model (omg_core/assets/models/default): see experiments/default_model/MODEL_CARD.md.
