@@ -97,6 +97,43 @@ def test_nonfinite_frames_are_left_out_and_shapes_checked():
         M.jerk(np.zeros((10, 3)), FPS)
 
 
+def test_multi_draw_metrics_known_answers():
+    """Two windows, three draws: each draw is the reference with every non-root body moved by a known offset."""
+    ref = np.zeros((2, 4, 30, 3))
+    draws = np.repeat(ref[:, None], 3, axis=1)  # (2, 3, 4, 30, 3)
+    for k, offset_mm in enumerate((10.0, 30.0, 50.0)):
+        draws[0, k, :, 1:, 0] = offset_mm / 1000  # window 0: draws 10, 30, 50 mm off along x
+    draws[1, 0, :, 1:, 1] = 0.020  # window 1: +20 mm along y, -20 mm along y,
+    draws[1, 1, :, 1:, 1] = -0.020
+    draws[1, 2, -1, 1:, 2] = 0.060  # ... and one draw exact but in its last frame, 60 mm off there
+    share = 29 / 30  # the pelvis is the root: root-relative, its own error is 0
+    values = M.multi_draw_metrics(draws, ref)
+    # Window 1's best draw over the horizon is the third (60 mm / 4 frames), at the last frame one of the others.
+    assert values["best_of_k_mpjpe_mm"] == pytest.approx(share * (10.0 + 15.0) / 2)
+    assert values["best_of_k_final_mm"] == pytest.approx(share * (10.0 + 20.0) / 2)
+    # Means: window 0's draws average to 30 mm; window 1's +y and -y cancel, the last-frame 60 mm is a third.
+    assert values["mean_of_k_mpjpe_mm"] == pytest.approx((30.0 * share + (20.0 * share) / 4) / 2)
+    per_draw = [10.0, 30.0, 50.0, 20.0, 20.0, 60.0 / 4]
+    assert values["draws_mpjpe_mm"] == pytest.approx(share * np.mean(per_draw))
+    # APD: window 0's ordered pairs are 20, 40, 20 mm apart (x2); window 1's: 40 mm, and the third draw sits
+    # 20 mm from the other two except in its last frame (sqrt(20^2 + 60^2) mm there).
+    far = (3 * 20.0 + np.hypot(20.0, 60.0)) / 4
+    expected = share * (2 * (20.0 + 40.0 + 20.0) + 2 * (40.0 + far + far)) / 12
+    assert values["apd_mm"] == pytest.approx(expected)
+
+
+def test_multi_draw_metrics_shapes_and_nonfinite_draws():
+    ref = _bodies(2)
+    draws = np.stack([ref, ref + 0.01], axis=1)  # (2, 2, T, 30, 3)
+    draws[0, 1] = np.nan  # window 0's second draw diverged: left out of its means
+    values = M.multi_draw_metrics(draws, ref)
+    assert values["best_of_k_mpjpe_mm"] == 0.0 and values["mean_of_k_mpjpe_mm"] == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(MotionFormatError, match=r"\(B, K, T, J, 3\)"):
+        M.multi_draw_metrics(ref, ref)
+    with pytest.raises(ConfigError, match="at least 2 draws"):
+        M.multi_draw_metrics(ref[:, None], ref)
+
+
 # ----------------------------------------------------------------------------- physical plausibility
 
 

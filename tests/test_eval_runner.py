@@ -254,6 +254,64 @@ def test_repeat_last_baseline_is_evaluated_like_a_motions_folder(work, tmp_path)
         assert again.metrics[key] == pytest.approx(value, rel=1e-5, abs=1e-9), key
 
 
+def test_several_draws_per_window_add_best_and_mean_of_k(work, tmp_path, capsys):
+    """K draws per window: draw 0 is the one-draw run, the others are seeded apart, and the K-draw columns
+    are computed from exactly those motions (the baseline's K copies give best = mean = its MPJPE, APD 0)."""
+    from omg_core.eval import metrics as M
+    from omg_core.runtime import OMG
+
+    single = EvalConfig(task="human_ref", num_samples=3, split="train", steps=2, simulate=False, seed=5)
+    one = run_eval(single, work["dataset"], model=work["run"])
+    args = ["eval", "--model", str(work["run"]), "--data", str(work["dataset"]), "--task", "human_ref", "--split",
+            "train", "-n", "3", "--steps", "2", "--seed", "5", "--no-sim", "--samples-per-window", "3",
+            "--out", str(tmp_path / "k3"), "--json"]
+    assert main(args) == 0
+    payload = _json_output(capsys)
+    metrics, baseline = payload["metrics"], payload["baseline"]["metrics"]
+    assert payload["details"]["samples_per_window"] == 3 and payload["config"]["samples_per_window"] == 3
+    for key, value in one.metrics.items():  # every one-draw column is draw 0's
+        assert metrics[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+    keys = [column["key"] for column in payload["columns"]]
+    assert keys[-5:] == ["draws_mpjpe_mm", "best_of_k_mpjpe_mm", "best_of_k_final_mm", "mean_of_k_mpjpe_mm", "apd_mm"]
+
+    # Recompute the K-draw columns from the motions the seeds promise: draw k of sample i is seed + i + k * N.
+    g1 = G1.load()
+    pipe = OMG.from_pretrained(work["run"], robot=g1)
+    from omg_core.data import WindowDataset
+    from omg_core.eval.runner import _condition_inputs
+
+    dataset = WindowDataset(work["dataset"], split="train", normalize=False)
+    windows = dataset.get_batch([sample.window for sample in one.samples])
+    qpos = windows["qpos"].numpy().astype(np.float64)
+    draws = np.stack([
+        np.stack([
+            pipe.generate(history=qpos[i, :10], seconds=2.0, seed=5 + i + k * 3, steps=2,
+                          **_condition_inputs("human_ref", dataset, sample, qpos[i, 10:], g1)).qpos[:60]
+            for k in range(3)
+        ])
+        for i, sample in enumerate(one.samples)
+    ])  # (3, 3, 60, 36)
+    assert not np.allclose(draws[:, 0], draws[:, 1])  # the draws differ
+    expected = M.multi_draw_metrics(g1.fk(draws), g1.fk(qpos[:, 10:]))
+    for key, value in expected.items():
+        assert metrics[key] == pytest.approx(value, rel=1e-5), key
+    assert metrics["best_of_k_mpjpe_mm"] <= metrics["draws_mpjpe_mm"] and metrics["apd_mm"] > 0.0
+    assert baseline["best_of_k_mpjpe_mm"] == pytest.approx(baseline["mpjpe_mm"])
+    assert baseline["mean_of_k_mpjpe_mm"] == pytest.approx(baseline["mpjpe_mm"]) and baseline["apd_mm"] == 0.0
+    assert len(list((tmp_path / "k3" / "motions").glob("*.npz"))) == 3  # the first draws, in manifest order
+
+
+def test_several_draws_per_window_are_refused_where_they_mean_nothing(work, tmp_path):
+    from omg_core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="rollout task"):
+        run_eval(EvalConfig(task="rollout", num_samples=2, samples_per_window=2, simulate=False),
+                 work["dataset"], model=work["run"])
+    with pytest.raises(ConfigError, match="--motions"):
+        run_eval(EvalConfig(task="human_ref", num_samples=2, samples_per_window=2), work["dataset"],
+                 motions_dir=tmp_path)
+
+
 def test_run_eval_python_api_without_simulation(work):
     result = run_eval(EvalConfig(task="human_ref", num_samples=3, split="train", steps=1, simulate=False),
                       work["dataset"], model=work["run"])

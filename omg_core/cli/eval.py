@@ -115,6 +115,16 @@ def evaluate(
     seed: Annotated[int, typer.Option("--seed", help="Seeds the window sample and the generations.")] = 0,
     split: Annotated[str, typer.Option("--split", help="val | train | all")] = "val",
     steps: Annotated[int, typer.Option("--steps", min=1, help="DDIM steps per generation.")] = 50,
+    samples_per_window: Annotated[
+        int,
+        typer.Option(
+            "--samples-per-window",
+            min=1,
+            max=64,
+            help="Window tasks: draws per window. K > 1 adds best-of-K (minADE, minFDE), mean-of-K and all-draws "
+            "GT MPJPE and the draws' spread (APD); the other columns stay on the first draw.",
+        ),
+    ] = 1,
     guidance: Annotated[
         str | None, typer.Option("--guidance", help="Global scale or per modality, e.g. 'text=3' (default: model's).")
     ] = None,
@@ -174,6 +184,7 @@ def evaluate(
         seed=seed,
         split=split,  # type: ignore[arg-type]
         steps=steps,
+        samples_per_window=samples_per_window,
         guidance=parsed_guidance,
         simulate=not no_sim,
         tracker=tracker,

@@ -21,6 +21,20 @@ Fall rate      fraction of sequences that fell (root height / tilt rule)    frac
 J-Limit        fraction of sequences with ``max_{t,j} e > ε = 1e-4`` rad     fraction
 =============  ===========================================================  ============
 
+**Several draws per window** (:func:`multi_draw_metrics`, ours, from the
+stochastic motion-prediction literature: DLow, BeLFusion). A diffusion model
+is a sampler, so one draw's MPJPE against the one real future pays for the
+spread of plausible futures as well as for the model's error. With K draws
+``p^k`` of each window, all root-relative:
+
+=======================  ===================================================================  ====
+best-of-K MPJPE          ``mean_b min_k MPJPE(p^k_b, p^ref_b)`` (minADE)                      mm
+best-of-K final error    ``mean_b min_k`` mean body error at the last frame (minFDE)          mm
+mean-of-K MPJPE          ``MPJPE(mean_k p^k, p^ref)``: the error of the draws' average        mm
+draws MPJPE              MPJPE pooled over all B·K draws (the one-draw MPJPE, less noisy)     mm
+APD                      ``mean_b mean_{k≠l} mean_{t,j} ‖p^k − p^l‖``: the draws' spread      mm
+=======================  ===================================================================  ====
+
 Frames with a non-finite position are left out of every mean (a diverged
 simulation still gets metrics over the part that ran); a metric with no valid
 term is NaN.
@@ -45,6 +59,7 @@ becomes non-finite (a blown-up simulation). The rule itself lives in
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -77,6 +92,7 @@ __all__ = [
     "joint_limit_rate",
     "joint_limit_violated",
     "mpjpe",
+    "multi_draw_metrics",
     "root_relative",
     "sequence_fallen",
     "tracking_metrics",
@@ -198,6 +214,48 @@ def e_acc(pred: np.ndarray, ref: np.ndarray) -> float:
     if pred.shape[-3] < 3:
         return float("nan")
     return 1000.0 * _mean_norm(np.diff(pred, n=2, axis=-3) - np.diff(ref, n=2, axis=-3))
+
+
+def multi_draw_metrics(draws: np.ndarray, ref: np.ndarray) -> dict[str, float]:
+    """Best-of-K, mean-of-K, pooled MPJPE and APD (mm) of ``draws (B, K, T, J, 3)`` against ``ref (B, T, J, 3)``.
+
+    Frames with a non-finite position are left out of each draw's means; a window whose draws are all
+    non-finite is left out of the best-of-K means.
+    """
+    draws = np.asarray(draws, dtype=np.float64)
+    ref = _positions(ref, "reference")
+    if draws.ndim != 5 or draws.shape[-1] != 3 or draws.shape[:1] + draws.shape[2:] != ref.shape or ref.ndim != 4:
+        raise MotionFormatError(
+            f"multi_draw_metrics: expected draws (B, K, T, J, 3) and a reference (B, T, J, 3) of the same B, T, J; "
+            f"got {tuple(draws.shape)} and {tuple(ref.shape)}"
+        )
+    num_draws = draws.shape[1]
+    if num_draws < 2:
+        raise ConfigError(f"multi_draw_metrics: needs at least 2 draws per window, got {num_draws}")
+    local = root_relative(draws)  # (B, K, T, J, 3)
+    local_ref = root_relative(ref)[:, None]  # (B, 1, T, J, 3)
+    errors = np.linalg.norm(local - local_ref, axis=-1)  # (B, K, T, J)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows stay NaN on purpose
+        per_draw = np.nanmean(errors, axis=(2, 3))  # (B, K) one draw's MPJPE (m)
+        final = np.nanmean(errors[:, :, -1], axis=-1)  # (B, K) its error at the last frame
+        best = np.nanmin(np.where(np.isfinite(per_draw), per_draw, np.inf), axis=1)  # (B,)
+        best_final = np.nanmin(np.where(np.isfinite(final), final, np.inf), axis=1)
+        # APD over ordered pairs k != l, one draw against the others at a time (B, K, K, T, J would not fit)
+        spreads = [
+            np.linalg.norm(np.delete(local, k, axis=1) - local[:, k : k + 1], axis=-1) for k in range(num_draws)
+        ]  # K x (B, K - 1, T, J)
+        apd = np.nanmean(np.stack(spreads))
+        mean_draw = np.nanmean(draws, axis=1)  # (B, T, J, 3)
+    finite_best = best[np.isfinite(best)]
+    finite_final = best_final[np.isfinite(best_final)]
+    return {
+        "best_of_k_mpjpe_mm": 1000.0 * float(finite_best.mean()) if finite_best.size else float("nan"),
+        "best_of_k_final_mm": 1000.0 * float(finite_final.mean()) if finite_final.size else float("nan"),
+        "mean_of_k_mpjpe_mm": mpjpe(mean_draw, ref),
+        "draws_mpjpe_mm": 1000.0 * _mean_norm(local - local_ref),
+        "apd_mm": 1000.0 * float(apd),
+    }
 
 
 # --------------------------------------------------------------------------- physical plausibility

@@ -26,7 +26,17 @@ if TYPE_CHECKING:
 
     from omg_core.eval.runner import EvalResult
 
-__all__ = ["PLOT_NAME", "TASK_COLUMNS", "Column", "columns_payload", "print_table", "render_plot", "write_outputs"]
+__all__ = [
+    "MULTI_DRAW_COLUMNS",
+    "PLOT_NAME",
+    "TASK_COLUMNS",
+    "Column",
+    "columns_payload",
+    "print_table",
+    "render_plot",
+    "result_columns",
+    "write_outputs",
+]
 
 PLOT_NAME = "eval.png"
 
@@ -144,6 +154,25 @@ add the ground-truth reconstruction errors; rollout is ours: see :mod:`omg_core.
 
 TEXT_EVALUATOR_COLUMNS = ("fid", "matching", "r1", "r2", "r3", "diversity")
 
+MULTI_DRAW_COLUMNS: list[Column] = [
+    Column("draws_mpjpe_mm", "GT MPJPE, all K draws", "lower", unit="mm"),
+    Column("best_of_k_mpjpe_mm", "GT MPJPE, best of K (minADE)", "lower", unit="mm"),
+    Column("best_of_k_final_mm", "GT final error, best of K (minFDE)", "lower", unit="mm"),
+    Column("mean_of_k_mpjpe_mm", "GT MPJPE of the K draws' mean", "lower", unit="mm"),
+    Column("apd_mm", "APD (spread of the K draws)", "higher", unit="mm"),
+]
+"""Columns a window task adds with ``samples_per_window`` K > 1 (:func:`omg_core.eval.metrics.multi_draw_metrics`)."""
+
+
+def result_columns(result: EvalResult) -> list[Column]:
+    """The columns ``result`` shows: its task's, without those skipped on purpose, plus the K-draw ones."""
+    skipped = _skipped_columns(result)
+    return [column for column in TASK_COLUMNS[result.task] if column.key not in skipped] + _draw_columns(result)
+
+
+def _draw_columns(result: EvalResult) -> list[Column]:
+    return MULTI_DRAW_COLUMNS if result.details.get("samples_per_window", 1) > 1 else []
+
 
 def _skipped_columns(result: EvalResult) -> set[str]:
     """Columns the run did not compute on purpose (the text task without an evaluator)."""
@@ -169,7 +198,7 @@ def columns_payload(result: EvalResult) -> list[dict[str, Any]]:
     """The task's columns with the model's and the real windows' values (raw) and their display strings."""
     rows = []
     skipped = _skipped_columns(result)
-    for column in TASK_COLUMNS[result.task]:
+    for column in TASK_COLUMNS[result.task] + _draw_columns(result):
         model, real = result.metrics.get(column.key), result.reference.get(column.key)
         baseline = _baseline_value(result, column.key)
         rows.append(
@@ -207,10 +236,7 @@ def print_table(result: EvalResult, console: Console | None = None) -> None:
     if result.baseline is not None:
         table.add_column(result.config.baseline, justify="right")
     table.add_column("real (GT)", justify="right", style="dim")
-    skipped = _skipped_columns(result)
-    for column in TASK_COLUMNS[result.task]:
-        if column.key in skipped:
-            continue
+    for column in result_columns(result):
         cells = [column.header(), column.display(result.metrics.get(column.key))]
         if result.baseline is not None:
             cells.append(column.display(result.baseline.get(column.key)))
@@ -239,11 +265,9 @@ def render_plot(result: EvalResult, path: str | os.PathLike) -> Path:
     Uses matplotlib when it is installed, else Pillow.
     """
     path = Path(path)
-    skipped = _skipped_columns(result)
     rows = [
         (column, result.metrics.get(column.key), _baseline_value(result, column.key), result.reference.get(column.key))
-        for column in TASK_COLUMNS[result.task]
-        if column.key not in skipped
+        for column in result_columns(result)
     ]
     title = f"omg eval: {result.task}, {len(result.samples)} samples"
     legend = "blue: model, orange: " + (result.config.baseline if result.baseline is not None else "-") + ", grey: real"

@@ -33,7 +33,11 @@ or, with ``task="rollout"``, long-horizon stability (:mod:`omg_core.eval.rollout
    the whole horizon (``mpjpe_mm``, ``g_mpjpe_mm``, ``ee_error_mm``,
    ``e_vel_mm``, ``e_acc_mm`` on FK bodies: "GT MPJPE" / "GT g-MPJPE" in the
    text and audio tables) and reports ``jerk_ratio`` (jerk / the real
-   windows' jerk).
+   windows' jerk). With ``samples_per_window`` K > 1 the model draws K motions
+   per window (draw k of sample i seeded ``seed + i + k·N``) and the table adds
+   best-of-K, mean-of-K and pooled MPJPE and the draws' spread (APD,
+   :func:`omg_core.eval.metrics.multi_draw_metrics`), for the baseline too; the
+   other columns, the quality bar and the written motions are the first draw's.
 """
 
 from __future__ import annotations
@@ -112,6 +116,10 @@ class EvalConfig(BaseModel):
     seed: int = Field(0, description="seeds the window sample and, as seed + i, the generation of sample i")
     split: Literal["val", "train", "all"] = "val"
     steps: int = Field(50, ge=1, description="DDIM steps per generation")
+    samples_per_window: int = Field(
+        1, ge=1, le=64, description="window tasks: draws per window; K > 1 adds the best-of-K, mean-of-K and APD "
+        "columns (every other column stays on the first draw)"
+    )
     guidance: float | dict[str, float] | str | None = Field(
         None, description="None: the model's per-modality defaults; a scale, {modality: scale} or \"text=3,audio=1.5\""
     )
@@ -497,8 +505,12 @@ def _window_rows(
     baseline: np.ndarray | None,
     dataset: Any,
     evaluator: Any,
+    draws: np.ndarray | None = None,
 ) -> tuple[dict[str, float | None], dict[str, float | None] | None, dict[str, float | None], dict[str, Any]]:
-    """The model's, the baseline's and the real windows' columns of a window task (text, audio, human_ref, pico)."""
+    """The model's, the baseline's and the real windows' columns of a window task (text, audio, human_ref, pico).
+
+    draws: the model's K > 1 draws per window ``(N, K, H, 36)`` (the first is ``generated``), or None.
+    """
     g1, config, fps, truth = rows.g1, rows.config, rows.fps, rows.truth
     details: dict[str, Any] = {}
     reference: dict[str, float | None] = {**_physical(g1, truth, fps)}
@@ -519,7 +531,9 @@ def _window_rows(
             details["text"] = {}
     music = _music_beats(dataset, rows.samples, config) if config.task == "audio" else None
 
-    def row(motions: np.ndarray, name: str) -> dict[str, float | None]:
+    truth_bodies = _bodies(g1, truth) if draws is not None else None
+
+    def row(motions: np.ndarray, name: str, motion_draws: np.ndarray | None = None) -> dict[str, float | None]:
         values: dict[str, float | None] = {**_physical(g1, motions, fps)}
         values["target_j_limit_rate"] = shared.joint_limit_rate(motions, g1.joint_limits)
         values["jerk_ratio"] = _ratio(values["jerk"], reference["jerk"])
@@ -528,6 +542,10 @@ def _window_rows(
             values.update(_tracking(g1, run, fps))
             details["fallen" if name == "model" else f"{name}_fallen"] = run.fallen.tolist()  # manifest order
         values.update(_reconstruction(g1, motions, truth))  # vs the real future, over the whole horizon
+        if motion_draws is not None:
+            bodies = _bodies(g1, motion_draws.reshape((-1,) + motion_draws.shape[2:]))  # (N*K, H, 30, 3)
+            bodies = bodies.reshape(motion_draws.shape[:2] + bodies.shape[1:])  # (N, K, H, 30, 3)
+            values.update({k: _clean(v) for k, v in shared.multi_draw_metrics(bodies, truth_bodies).items()})
         if config.task == "pico":
             devices = np.stack([pico_proxy_keypoints(q, g1)[..., :3] for q in motions])  # (N, H, 3, 3)
             devices_true = np.stack([pico_proxy_keypoints(q, g1)[..., :3] for q in truth])
@@ -544,8 +562,14 @@ def _window_rows(
             details["audio"] = audio_details
         return values
 
-    metrics = row(generated, "model")
-    baseline_metrics = None if baseline is None else row(baseline, "baseline")
+    metrics = row(generated, "model", draws)
+    if baseline is None:
+        baseline_metrics = None
+    else:  # a deterministic baseline's K draws are K copies: best-of-K = mean-of-K = its MPJPE, APD 0
+        copies = None if draws is None else np.repeat(baseline[:, None], draws.shape[1], axis=1)
+        baseline_metrics = row(baseline, "baseline", copies)
+    if draws is not None:
+        details["samples_per_window"] = int(draws.shape[1])
     return metrics, baseline_metrics, reference, details
 
 
@@ -684,6 +708,9 @@ def run_eval(
 
     if (model is None) == (motions_dir is None):
         raise ConfigError("omg eval: give exactly one of a model (--model RUN) or a motions folder (--motions DIR)")
+    if config.samples_per_window > 1 and (config.task == "rollout" or motions_dir is not None):
+        what = "the rollout task (use --num-samples for more rollouts)" if config.task == "rollout" else "--motions"
+        raise ConfigError(f"omg eval: --samples-per-window {config.samples_per_window} does not apply to {what}")
     report = progress or (lambda stage, done, total: None)
     timings: dict[str, float] = {}
     begin = time.perf_counter()
@@ -741,8 +768,11 @@ def run_eval(
     timings["setup_s"] = time.perf_counter() - begin  # dataset, evaluator, samples
 
     # 2. motions: the model's (or the folder's) and the baseline's
+    draws = None
     if motions_dir is None:
-        generated = _generate(model, config, dataset, samples, truth_all, g1, device, report, timings, frames)
+        every_draw = _generate(model, config, dataset, samples, truth_all, g1, device, report, timings, frames)
+        generated = every_draw[0]  # (N, frames, 36) the first draw: the main columns and the written motions
+        draws = np.swapaxes(every_draw, 0, 1) if config.samples_per_window > 1 else None  # (N, K, frames, 36)
     if out_dir is not None and motions_dir is None:
         _write_motions(
             Path(out_dir), generated, fps, samples, {"omg_eval": {"task": config.task, "model": str(_describe(model))}}
@@ -756,7 +786,9 @@ def run_eval(
         real = _real_continuations(dataset, samples, frames)
         metrics, baseline_metrics, reference, details = _rollout_rows(rows, generated, baseline, real)
     else:
-        metrics, baseline_metrics, reference, details = _window_rows(rows, generated, baseline, dataset, text_evaluator)
+        metrics, baseline_metrics, reference, details = _window_rows(
+            rows, generated, baseline, dataset, text_evaluator, draws
+        )
     details = {"num_samples": len(samples), "fps": fps, "horizon": horizon, "frames": frames, **details}
     details["quality_bar"] = _quality_bar(config.task, metrics, baseline_metrics)
     timings["simulate_s"] = rows.simulate_s
@@ -817,7 +849,8 @@ def _generate(
     timings: dict[str, float],
     frames: int,
 ) -> np.ndarray:
-    """The model's motions ``(N, frames, 36)``; a rollout that went non-finite is NaN after its last plan."""
+    """The model's motions ``(K, N, frames, 36)``, K = ``samples_per_window`` (draw k of sample i is seeded
+    ``seed + i + k·N``); a rollout that went non-finite is NaN after its last plan."""
     from omg_core.runtime import OMG
 
     begin = time.perf_counter()
@@ -834,24 +867,28 @@ def _generate(
     if not rollout and config.task not in pipe.modalities:
         raise ConfigError(f"task {config.task!r}: the model has no {config.task!r} modality (it has: {pipe.modalities})")
     conditioned = not rollout or "text" in pipe.modalities  # a rollout follows the caption when it can
-    generated = np.full((len(samples), frames, 36), np.nan, dtype=np.float64)
+    num_draws, count = config.samples_per_window, len(samples)
+    generated = np.full((num_draws, count, frames, 36), np.nan, dtype=np.float64)
     begin = time.perf_counter()
     for position, sample in enumerate(samples):
-        report("generate", position, len(samples))
         inputs = _condition_inputs(config.task, dataset, sample, truth_all[position, history:], g1) if conditioned else {}
-        motion = pipe.generate(
-            history=truth_all[position, :history],
-            seconds=frames / fps,
-            seed=config.seed + sample.index,
-            steps=config.steps,
-            guidance=config.guidance if inputs else None,
-            execute_seconds=config.execute_seconds if rollout else None,
-            **inputs,
-        )
-        if motion.num_frames < frames and not rollout:
-            raise MotionFormatError(f"sample {sample.index}: the model returned {motion.num_frames} < {frames} frames")
-        generated[position, : motion.num_frames] = motion.qpos[:frames]  # a diverged rollout stops early: NaN after
-    report("generate", len(samples), len(samples))
+        for draw in range(num_draws):
+            report("generate", position * num_draws + draw, count * num_draws)
+            motion = pipe.generate(
+                history=truth_all[position, :history],
+                seconds=frames / fps,
+                seed=config.seed + sample.index + draw * count,
+                steps=config.steps,
+                guidance=config.guidance if inputs else None,
+                execute_seconds=config.execute_seconds if rollout else None,
+                **inputs,
+            )
+            if motion.num_frames < frames and not rollout:
+                raise MotionFormatError(
+                    f"sample {sample.index}: the model returned {motion.num_frames} < {frames} frames"
+                )
+            generated[draw, position, : motion.num_frames] = motion.qpos[:frames]  # diverged rollout: NaN after
+    report("generate", count * num_draws, count * num_draws)
     timings["generate_s"] = time.perf_counter() - begin
     if rollout:
         timings["plans"] = float(len(samples) * math.ceil(frames / max(1, round(config.execute_seconds * fps))))
