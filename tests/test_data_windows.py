@@ -229,4 +229,19 @@ def test_normalizer_holds_the_statistics_of_every_training_window(dataset: Windo
     np.testing.assert_allclose(normalizer.mean.numpy(), encoded.mean(0).numpy(), atol=2e-5)
     np.testing.assert_allclose(normalizer.raw_std.numpy(), encoded.std(0, unbiased=False).numpy(), atol=2e-5)
     assert normalizer.count == encoded.shape[0]
+    # ... and their range, which generation clips each step's x0 to (clip_x0)
+    np.testing.assert_allclose(normalizer.low.numpy(), encoded.min(0).values.numpy(), atol=2e-5)
+    np.testing.assert_allclose(normalizer.high.numpy(), encoded.max(0).values.numpy(), atol=2e-5)
+
+    # A normalizer of the same data without its range (an older checkpoint) gets exactly that range back.
+    from omg_core.data.errors import DatasetError
+    from omg_core.data.windows import normalizer_with_data_range
+    from omg_core.motion.normalizer import Normalizer
+
+    bare = Normalizer(normalizer.mean, normalizer.raw_std, count=normalizer.count)
+    restored = normalizer_with_data_range(bare, dataset.store)
+    torch.testing.assert_close(restored.low, normalizer.low, rtol=0, atol=0)
+    torch.testing.assert_close(restored.high, normalizer.high, rtol=0, atol=0)
+    with pytest.raises(DatasetError, match="not the data this normalizer was computed from"):
+        normalizer_with_data_range(Normalizer(normalizer.mean + 0.01, normalizer.raw_std), dataset.store)
     assert dataset.store.manifest["normalizer"] == {"split": "train", "windows": len(dataset), "frames": len(encoded)}

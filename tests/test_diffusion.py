@@ -448,6 +448,29 @@ def test_ddim_sample_equals_manual_loop_and_calls_back() -> None:
     assert torch.equal(sample, states[-1])  # last step goes to abar = 1
 
 
+def test_clip_x0_clamps_every_steps_prediction_channel_wise() -> None:
+    from omg_core.diffusion import clip_x0
+
+    shape = (2, HORIZON, 125)
+    low, high = torch.full((125,), -0.3), torch.full((125,), 0.3)
+    low[:5], high[:5] = -5.0, 5.0  # five channels with room to move
+    seen: list[torch.Tensor] = []
+    sample = ddim_sample(
+        _smooth_model, shape, DDIMScheduler(), num_inference_steps=10, generator=torch.Generator().manual_seed(2),
+        x0_range=(low, high), callback=lambda i, t, x_prev, x0_pred: seen.append(x0_pred),
+    )
+    free = ddim_sample(_smooth_model, shape, DDIMScheduler(), num_inference_steps=10,
+                       generator=torch.Generator().manual_seed(2))
+    assert all(((x >= low) & (x <= high)).all() for x in seen) and torch.equal(sample, seen[-1])
+    assert (free.abs() > 0.3).any() and not torch.allclose(sample, free)
+    # The helper itself: a no-op without a range, a channel-wise clamp with one, shapes checked.
+    x = torch.linspace(-1, 1, 125).expand(3, 125)
+    assert clip_x0(x, None) is x
+    torch.testing.assert_close(clip_x0(x, (low, high)), torch.maximum(torch.minimum(x, high), low))
+    with pytest.raises(ConfigError, match=r"x0_range: expected \(low, high\) of shape \(125,\)"):
+        clip_x0(x, (low[:3], high[:3]))
+
+
 def test_ddim_sample_rejects_bad_input() -> None:
     with pytest.raises(ModelInputError, match="x_T has shape"):
         ddim_sample(_smooth_model, (2, 4, 3), DDIMScheduler(), x_T=torch.zeros(2, 4, 4))

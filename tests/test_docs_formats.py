@@ -121,11 +121,16 @@ def test_normalizer_tensors_and_metadata(doc: str, tmp_path: Path) -> None:
     rows = [r for r in _table_rows(section) if r[0].startswith("`")]  # both tables, headers dropped
     tensors = {_first_code(r[0]) for r in rows if "(125,)" in r[1]}
     metadata = {_first_code(r[0]) for r in rows if "(125,)" not in r[1]}
-    path = Normalizer(torch.zeros(125), torch.full((125,), 0.5)).save(tmp_path / "normalizer.safetensors")
-    with safe_open(str(path), "pt") as handle:
-        assert set(handle.keys()) == tensors
-        written = set(handle.metadata())
-    assert written <= metadata and metadata - written <= {"count"}
+    plain = Normalizer(torch.zeros(125), torch.full((125,), 0.5))
+    ranged = plain.with_range(torch.full((125,), -1.0), torch.ones(125))
+    optional = {_first_code(r[0]) for r in rows if "optional" in r[1]}
+    assert optional == {"low", "high"}
+    for normalizer, keys in ((plain, tensors - optional), (ranged, tensors)):
+        path = normalizer.save(tmp_path / "normalizer.safetensors")
+        with safe_open(str(path), "pt") as handle:
+            assert set(handle.keys()) == keys
+            written = set(handle.metadata())
+        assert written <= metadata and metadata - written <= {"count"}
 
 
 def test_motion_npz_keys(doc: str, tmp_path: Path) -> None:

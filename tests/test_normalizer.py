@@ -174,6 +174,60 @@ def test_save_load_round_trip(tmp_path: Path, clip_frames: np.ndarray) -> None:
         Normalizer.load(path, num_channels=125)
 
 
+def test_data_range_is_tracked_merged_saved_and_normalized(tmp_path: Path, clip_frames: np.ndarray) -> None:
+    half = len(clip_frames) // 2
+    shards = FeatureStatsAccumulator().update(clip_frames[:half]).merge(FeatureStatsAccumulator().update(clip_frames[half:]))
+    np.testing.assert_array_equal(shards.low, clip_frames.min(axis=0))
+    np.testing.assert_array_equal(shards.high, clip_frames.max(axis=0))
+    normalizer = shards.to_normalizer()
+    assert normalizer.has_range
+    low, high = normalizer.normalized_range()
+    normalized = normalizer.normalize(torch.as_tensor(clip_frames, dtype=torch.float32))
+    torch.testing.assert_close(normalized.min(dim=0).values, low, rtol=0, atol=1e-5)
+    torch.testing.assert_close(normalized.max(dim=0).values, high, rtol=0, atol=1e-5)
+
+    loaded = Normalizer.load(normalizer.save(tmp_path / "ranged.safetensors"))
+    assert loaded.has_range and "range=yes" in repr(loaded)
+    for name in ("low", "high"):
+        torch.testing.assert_close(getattr(loaded, name), getattr(normalizer, name), rtol=0, atol=0)
+    # A file without the range (an older one, the official statistics) loads without one.
+    plain = Normalizer(normalizer.mean, normalizer.raw_std)
+    assert not Normalizer.load(plain.save(tmp_path / "plain.safetensors")).has_range
+    with pytest.raises(ConfigError, match="no data range"):
+        plain.normalized_range()
+    again = plain.with_range(clip_frames.min(axis=0), clip_frames.max(axis=0))
+    torch.testing.assert_close(again.normalized_range()[1], high)
+    torch.testing.assert_close(again.std, normalizer.std, rtol=0, atol=0)
+
+
+def test_data_range_errors(tmp_path: Path) -> None:
+    mean, std = torch.zeros(3), torch.ones(3)
+    with pytest.raises(ConfigError, match="given together"):
+        Normalizer(mean, std, low=torch.zeros(3))
+    with pytest.raises(ConfigError, match=r"low\[1\] = 1.0 > high\[1\] = 0.0"):
+        Normalizer(mean, std, low=torch.tensor([0.0, 1.0, 0.0]), high=torch.zeros(3))
+    with pytest.raises(ConfigError, match=r"the mean's shape \(3,\)"):
+        Normalizer(mean, std, low=torch.zeros(2), high=torch.zeros(2))
+    good = Normalizer(mean, std).save(tmp_path / "n.safetensors")
+    tensors, metadata = _tensors_and_metadata(good)
+    one_sided = _write_normalizer_file(tmp_path / "one.safetensors", {**tensors, "low": torch.zeros(3)}, metadata)
+    crossed = _write_normalizer_file(
+        tmp_path / "crossed.safetensors", {**tensors, "low": torch.ones(3), "high": torch.zeros(3)}, metadata
+    )
+    with pytest.raises(CheckpointError, match=r"one\.safetensors: has only one of the tensors 'low' and 'high'"):
+        Normalizer.load(one_sided)
+    with pytest.raises(CheckpointError, match=r"crossed\.safetensors: tensor 'low'\[0\] is above 'high'\[0\]"):
+        Normalizer.load(crossed)
+
+
+def _tensors_and_metadata(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """Every tensor and the metadata of a safetensors file (to write edited copies of it)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as handle:
+        return {key: handle.get_tensor(key) for key in handle.keys()}, dict(handle.metadata())
+
+
 def _write_normalizer_file(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> Path:
     save_file({key: value.clone() for key, value in tensors.items()}, str(path), metadata=metadata)
     return path

@@ -225,6 +225,31 @@ def test_checkpoint_recommended_guidance_reaches_generate(plugin, run_dir, tmp_p
         OMG.from_pretrained(tuned)
 
 
+def test_x0_is_clipped_to_the_data_range_when_the_normalizer_has_one(run_dir, pipe, tmp_path):
+    """A normalizer with low/high turns clipping on (every plan's features stay inside the range); without one
+    it stays off and clip_x0=True is refused; the guided sampler and the plain DDIM loop clip alike."""
+    import shutil
+
+    assert not pipe.clip_x0 and pipe.generate(seed=1, steps=STEPS).meta["clip_x0"] is False
+    with pytest.raises(ConfigError, match="no data range"):
+        pipe.generate(seed=1, steps=STEPS, clip_x0=True)
+    narrow = tmp_path / "narrow"
+    shutil.copytree(run_dir, narrow)
+    normalizer = Normalizer.load(narrow / "normalizer.safetensors")
+    spread = 0.1 * normalizer.std  # a tenth of σ either side of the mean: the tiny model's output leaves it
+    normalizer.with_range(normalizer.mean - spread, normalizer.mean + spread).save(narrow / "normalizer.safetensors")
+    clipped = OMG.from_pretrained(narrow, seam_blend_frames=0)
+    assert clipped.clip_x0
+    motion = clipped.generate(seed=1, steps=STEPS, seconds=3.0)
+    assert motion.meta["clip_x0"] is True
+    assert np.abs(motion.features_normalized).max() <= 0.1 + 1e-5  # every executed frame of both plans
+    free = clipped.generate(seed=1, steps=STEPS, seconds=3.0, clip_x0=False)
+    assert free.meta["clip_x0"] is False and np.abs(free.features_normalized).max() > 0.2
+    assert not OMG.from_pretrained(narrow, clip_x0=False).clip_x0
+    with pytest.raises(ConfigError, match="clip_x0 must be True, False or None"):
+        OMG.from_pretrained(narrow, clip_x0="yes")
+
+
 def test_bf16_pipeline_stays_close_to_fp32(run_dir, pipe):
     fp32 = pipe.generate(tag="walk", seconds=1.0, seed=0, steps=STEPS)
     bf16_pipe = OMG.from_pretrained(run_dir, dtype=torch.bfloat16)

@@ -1,6 +1,7 @@
 """Copy a trained run into the package as the default model (``omg_core/assets/models/default``).
 
-    python experiments/default_model/ship.py RUN [--eval-dir DIR]... [--guidance text=1.0] [--dest DIR] [--max-mb 20]
+    python experiments/default_model/ship.py RUN [--eval-dir DIR]... [--guidance text=1.0] [--data DATASET]
+        [--dest DIR] [--max-mb 20]
 
 Loads RUN's exported model (the EMA weights), checks that it names its text
 encoder portably (``pkg://`` or a hub id, never this machine's absolute path),
@@ -9,7 +10,9 @@ records in ``config.json``'s metadata how it was trained (the run's resolved
 config, steps, wall time, throughput, machine) and, with ``--eval-dir``, the
 ``results.json`` summaries of ``omg eval`` runs. ``--guidance`` stores the
 guidance scales the model was tuned for (``recommended_guidance``), which
-generation then uses by default. The model card
+generation then uses by default. ``--data`` adds the training data's
+per-channel range to a normalizer that has none (so generation clips x0 to
+it, ``clip_x0``); its μ/σ must be the dataset's. The model card
 (``MODEL_CARD.md`` next to this script) is copied in as ``README.md``.
 Fails, leaving the previous default untouched, when the result exceeds
 ``--max-mb``.
@@ -78,6 +81,9 @@ def main(argv: list[str] | None = None) -> int:
         default="",
         help="Recommended guidance, 'NAME=SCALE,...' (e.g. text=1.0): the default when a call gives none.",
     )
+    parser.add_argument(
+        "--data", type=Path, help="The dataset RUN was trained on: adds its data range to a normalizer without one."
+    )
     args = parser.parse_args(argv)
     recommended = {}
     for item in filter(None, (part.strip() for part in args.guidance.split(","))):
@@ -90,6 +96,11 @@ def main(argv: list[str] | None = None) -> int:
     from omg_core.model.pretrained import load_pretrained, save_pretrained
 
     model, normalizer, checkpoint = load_pretrained(args.run)
+    if args.data is not None and normalizer is not None and not normalizer.has_range:
+        from omg_core.data.store import DatasetStore
+        from omg_core.data.windows import normalizer_with_data_range
+
+        normalizer = normalizer_with_data_range(normalizer, DatasetStore.open(args.data))
     for config in model.modality_configs.values():
         encoder = getattr(config, "encoder", None)
         if encoder is not None and Path(encoder).is_absolute():

@@ -128,6 +128,13 @@ def evaluate(
     guidance: Annotated[
         str | None, typer.Option("--guidance", help="Global scale or per modality, e.g. 'text=3' (default: model's).")
     ] = None,
+    clip_x0: Annotated[
+        bool | None,
+        typer.Option(
+            "--clip-x0/--no-clip-x0",
+            help="Clamp each denoising step's x0 to the training data's range (default: the model's; see omg generate).",
+        ),
+    ] = None,
     no_sim: Annotated[bool, typer.Option("--no-sim", help="Skip the tracker (no tracker-executed columns).")] = False,
     tracker: Annotated[str, typer.Option("--tracker", help="Tracker that executes the motions.")] = "pd",
     root_assist: Annotated[
@@ -185,6 +192,7 @@ def evaluate(
         split=split,  # type: ignore[arg-type]
         steps=steps,
         samples_per_window=samples_per_window,
+        clip_x0=clip_x0,
         guidance=parsed_guidance,
         simulate=not no_sim,
         tracker=tracker,

@@ -219,6 +219,14 @@ def generate(
             "weighted exp(-decay x replans ago) (inf: the newest plan only; default: the pipeline's, 0.5).",
         ),
     ] = None,
+    clip_x0: Annotated[
+        bool | None,
+        typer.Option(
+            "--clip-x0/--no-clip-x0",
+            help="Clamp every denoising step's x0 prediction to the training data's per-channel range "
+            "(default: on when the checkpoint's normalizer records that range).",
+        ),
+    ] = None,
     device: Annotated[str, typer.Option("--device", help="torch device (cpu, cuda, cuda:1).")] = "cpu",
     bf16: Annotated[bool, typer.Option("--bf16", help="Run the denoiser steps in bfloat16.")] = False,
     dit_cache: Annotated[
@@ -286,6 +294,7 @@ def generate(
         execute_seconds=execute_seconds,
         seam_blend_frames=seam_blend,
         ensemble_decay=ensemble_decay,
+        clip_x0=clip_x0,
         **modality_inputs,
     )
     written = None if out is None else motion.save(out, robot=pipe.robot)

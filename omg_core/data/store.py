@@ -543,7 +543,7 @@ def write_dataset(
     from omg_core.data.windows import feature_statistics  # windows builds on this module
 
     accumulator, used = feature_statistics(store, split="train", max_windows=stats_max_windows)
-    Normalizer(accumulator.mean, accumulator.std, count=accumulator.count).save(work / NORMALIZER_FILE)
+    accumulator.to_normalizer().save(work / NORMALIZER_FILE)  # μ, σ and the data range of the train split
     summary = store.summary()
     manifest["counts"].update(
         {

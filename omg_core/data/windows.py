@@ -48,9 +48,16 @@ from omg_core.data.errors import DatasetError
 from omg_core.data.store import SPLITS, DatasetStore, window_counts
 from omg_core.errors import ConfigError
 from omg_core.motion.features import FEATURE_DIM
-from omg_core.motion.normalizer import FeatureStatsAccumulator
+from omg_core.motion.normalizer import FeatureStatsAccumulator, Normalizer
 
-__all__ = ["WindowDataset", "WindowIndex", "collate_windows", "feature_statistics", "gather_rows"]
+__all__ = [
+    "WindowDataset",
+    "WindowIndex",
+    "collate_windows",
+    "feature_statistics",
+    "gather_rows",
+    "normalizer_with_data_range",
+]
 
 Split = Literal["train", "val", "all"]
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -343,3 +350,24 @@ def feature_statistics(
         anchor = gather_rows(store, "qpos", shard, row + history - 1, 1)[:, 0]  # (b, 36)
         accumulator.update(canonicalize(world, anchor))
     return accumulator, int(chosen.size)
+
+
+def normalizer_with_data_range(normalizer: Normalizer, store: DatasetStore) -> Normalizer:
+    """``normalizer`` with the per-channel range of ``store``'s training frames, for one that has none.
+
+    For a checkpoint or dataset from before normalizers recorded their range: the statistics are recomputed
+    from the same windows ``omg data build`` uses (its ``normalizer`` manifest entry), and they must give the
+    normalizer's own μ and σ, so the range belongs to the data the model was trained on.
+    """
+    recorded = store.manifest.get("normalizer", {})
+    max_windows = recorded.get("windows")
+    accumulator, _ = feature_statistics(store, split="train", max_windows=max_windows)
+    mean, std = normalizer.mean.double().cpu().numpy(), normalizer.raw_std.double().cpu().numpy()
+    mean_gap = float(np.abs(accumulator.mean - mean).max())
+    std_gap = float(np.abs(accumulator.std - std).max())
+    if mean_gap > 1e-4 or std_gap > 1e-4:
+        raise DatasetError(
+            f"{store.root}: its training frames give μ/σ {mean_gap:.2g}/{std_gap:.2g} away from the normalizer's: "
+            "it is not the data this normalizer was computed from, so its range would not be the model's"
+        )
+    return normalizer.with_range(accumulator.low, accumulator.high)

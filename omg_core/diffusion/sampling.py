@@ -16,7 +16,29 @@ from omg_core.diffusion.scheduler import DDIMScheduler
 from omg_core.errors import ConfigError
 from omg_core.model.conditioning import Condition, ModelInputError
 
-__all__ = ["SamplingCallback", "ddim_sample"]
+__all__ = ["SamplingCallback", "X0Range", "clip_x0", "ddim_sample"]
+
+X0Range = tuple[Tensor, Tensor]
+"""Per-channel ``(low, high)`` bounds of the x0 prediction, each (C,) in the model's (normalized) units."""
+
+
+def clip_x0(x0_pred: Tensor, x0_range: X0Range | None) -> Tensor:
+    """``x0_pred`` [..., C] clamped channel-wise to ``x0_range`` (unchanged for None).
+
+    Like diffusers' ``clip_sample`` for images in [-1, 1]: every step's x0 prediction is kept inside the range
+    of the training data, so DDIM never steps towards a state no training frame has.
+    """
+    if x0_range is None:
+        return x0_pred
+    low, high = x0_range
+    channels = x0_pred.shape[-1]
+    if tuple(low.shape) != (channels,) or tuple(high.shape) != (channels,):
+        raise ConfigError(
+            f"x0_range: expected (low, high) of shape ({channels},) each, got {tuple(low.shape)} and {tuple(high.shape)}"
+        )
+    low = low.to(device=x0_pred.device, dtype=x0_pred.dtype)
+    high = high.to(device=x0_pred.device, dtype=x0_pred.dtype)
+    return torch.maximum(torch.minimum(x0_pred, high), low)
 
 # callback(step_index, t, x_prev, x0_pred), called after every step.
 SamplingCallback = Callable[[int, int, Tensor, Tensor], None]
@@ -37,6 +59,7 @@ def ddim_sample(
     batched: bool = True,
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
+    x0_range: X0Range | None = None,
 ) -> Tensor:
     """Sample x0 of ``shape`` [B,H,C] with DDIM.
 
@@ -50,6 +73,7 @@ def ddim_sample(
     callback: called as ``callback(i, t, x_prev, x0_pred)`` after step i.
     batched: run all guidance branches of a step as one model call.
     dtype, device: of the drawn noise (device defaults to the generator's).
+    x0_range: per-channel (low, high) each step's x0 prediction is clamped to (:func:`clip_x0`); None: off.
 
     Returns the x0 prediction of the last step. The scheduler steps to
     abar = 1 after its last timestep, so this equals the final DDIM state.
@@ -72,7 +96,7 @@ def ddim_sample(
     x0_pred = x_t
     for step_index, timestep in enumerate(scheduler.timesteps.tolist()):
         t_batch = torch.full((batch,), timestep, dtype=torch.long, device=x_t.device)
-        x0_pred = guidance.predict(model_fn, x_t, t_batch, conditions, batched=batched)
+        x0_pred = clip_x0(guidance.predict(model_fn, x_t, t_batch, conditions, batched=batched), x0_range)
         x_t = scheduler.step(x0_pred, timestep, x_t, generator=generator)
         if callback is not None:
             callback(step_index, timestep, x_t, x0_pred)

@@ -123,6 +123,9 @@ class EvalConfig(BaseModel):
     guidance: float | dict[str, float] | str | None = Field(
         None, description="None: the model's per-modality defaults; a scale, {modality: scale} or \"text=3,audio=1.5\""
     )
+    clip_x0: bool | None = Field(
+        None, description="clamp each step's x0 to the training data's range (None: the model's default)"
+    )
     simulate: bool = Field(True, description="execute motions with the tracker (tracker-executed columns)")
     tracker: str = "pd"
     root_assist: float | None = Field(None, gt=0.0, le=1.0, description="executor root assist (aid, not physics)")
@@ -881,6 +884,7 @@ def _generate(
                 steps=config.steps,
                 guidance=config.guidance if inputs else None,
                 execute_seconds=config.execute_seconds if rollout else None,
+                clip_x0=config.clip_x0,
                 **inputs,
             )
             if motion.num_frames < frames and not rollout:

@@ -14,6 +14,14 @@ no usable signal, and dividing by its tiny σ would amplify sampling noise of
 the unit-variance diffusion output by up to 1/σ when denormalized. With the
 floor, such a channel's unit of normalized error is at most 1 cm / 0.6°. The
 official OMG statistics' smallest σ is 0.039, so the floor never changes them.
+
+**Data range.** A normalizer computed from a dataset also keeps each
+channel's minimum and maximum over the same frames (``low``, ``high``, raw
+units). The sampler can clip the denoiser's x0 prediction to that range
+(:meth:`Normalizer.normalized_range`; ``clip_x0`` in
+:class:`omg_core.runtime.OMG`), the motion analogue of clipping images to
+[-1, 1]: it keeps a replanning rollout from drifting into root tilts or body
+offsets no training frame has. The official statistics carry no range.
 """
 
 from __future__ import annotations
@@ -76,6 +84,8 @@ class FeatureStatsAccumulator:
         self.count = 0
         self._mean: np.ndarray | None = None
         self._m2: np.ndarray | None = None
+        self._low: np.ndarray | None = None
+        self._high: np.ndarray | None = None
 
     def update(self, batch: ArrayLike) -> FeatureStatsAccumulator:
         """Add every frame of ``batch`` (..., C); non-finite values are an error."""
@@ -95,7 +105,7 @@ class FeatureStatsAccumulator:
         batch_count = rows.shape[0]
         batch_mean = rows.mean(axis=0)
         batch_m2 = ((rows - batch_mean) ** 2).sum(axis=0)
-        self._combine(batch_count, batch_mean, batch_m2)
+        self._combine(batch_count, batch_mean, batch_m2, rows.min(axis=0), rows.max(axis=0))
         return self
 
     def merge(self, other: FeatureStatsAccumulator) -> FeatureStatsAccumulator:
@@ -108,13 +118,16 @@ class FeatureStatsAccumulator:
             )
         self.num_channels = other.num_channels
         assert other._mean is not None and other._m2 is not None
-        self._combine(other.count, other._mean, other._m2)
+        assert other._low is not None and other._high is not None
+        self._combine(other.count, other._mean, other._m2, other._low, other._high)
         return self
 
-    def _combine(self, count: int, mean: np.ndarray, m2: np.ndarray) -> None:
-        if self.count == 0 or self._mean is None or self._m2 is None:
+    def _combine(self, count: int, mean: np.ndarray, m2: np.ndarray, low: np.ndarray, high: np.ndarray) -> None:
+        if self.count == 0 or self._mean is None or self._m2 is None or self._low is None or self._high is None:
             self.count, self._mean, self._m2 = count, mean.copy(), m2.copy()
+            self._low, self._high = low.copy(), high.copy()
             return
+        self._low, self._high = np.minimum(self._low, low), np.maximum(self._high, high)
         total = self.count + count
         delta = mean - self._mean
         self._mean = self._mean + delta * (count / total)
@@ -143,8 +156,22 @@ class FeatureStatsAccumulator:
     def std(self) -> np.ndarray:
         return np.sqrt(self.var)
 
+    @property
+    def low(self) -> np.ndarray:
+        """(C,) float64 per-channel minimum."""
+        self._require_data()
+        assert self._low is not None
+        return self._low.copy()
+
+    @property
+    def high(self) -> np.ndarray:
+        """(C,) float64 per-channel maximum."""
+        self._require_data()
+        assert self._high is not None
+        return self._high.copy()
+
     def to_normalizer(self, std_floor: float = DEFAULT_STD_FLOOR) -> Normalizer:
-        return Normalizer(self.mean, self.std, std_floor=std_floor, count=self.count)
+        return Normalizer(self.mean, self.std, std_floor=std_floor, count=self.count, low=self.low, high=self.high)
 
 
 class Normalizer(nn.Module):
@@ -153,11 +180,14 @@ class Normalizer(nn.Module):
     ``mean`` and ``std`` are float32 buffers of shape (C,); :meth:`normalize`
     and :meth:`denormalize` accept any (..., C) floating tensor and compute on
     its device and dtype. ``std`` holds the floored σ; ``raw_std`` the data's.
+    ``low`` / ``high`` (optional, raw units) are the data's per-channel range.
     """
 
     mean: Tensor
     std: Tensor
     raw_std: Tensor
+    low: Tensor | None
+    high: Tensor | None
 
     def __init__(
         self,
@@ -166,6 +196,8 @@ class Normalizer(nn.Module):
         *,
         std_floor: float = DEFAULT_STD_FLOOR,
         count: int | None = None,
+        low: ArrayLike | Iterable[float] | None = None,
+        high: ArrayLike | Iterable[float] | None = None,
     ) -> None:
         super().__init__()
         if not (isinstance(std_floor, (int, float)) and math.isfinite(std_floor) and std_floor > 0):
@@ -184,6 +216,25 @@ class Normalizer(nn.Module):
         self.register_buffer("mean", mean_t.to(torch.float32))
         self.register_buffer("raw_std", std_t.to(torch.float32))
         self.register_buffer("std", std_t.clamp_min(self.std_floor).to(torch.float32))
+        if (low is None) != (high is None):
+            raise ConfigError("low and high (the data range) must be given together")
+        low_t = high_t = None
+        if low is not None and high is not None:
+            low_t = torch.as_tensor(np.asarray(low, dtype=np.float64))
+            high_t = torch.as_tensor(np.asarray(high, dtype=np.float64))
+            if low_t.shape != mean_t.shape or high_t.shape != mean_t.shape:
+                raise ConfigError(
+                    f"low and high must have the mean's shape {tuple(mean_t.shape)}, got {tuple(low_t.shape)} and "
+                    f"{tuple(high_t.shape)}"
+                )
+            if not (torch.isfinite(low_t).all() and torch.isfinite(high_t).all()):
+                raise ConfigError("low and high must be finite")
+            if (low_t > high_t).any():
+                channel = int(torch.nonzero(low_t > high_t)[0, 0])
+                raise ConfigError(f"low[{channel}] = {low_t[channel].item()} > high[{channel}] = {high_t[channel].item()}")
+            low_t, high_t = low_t.to(torch.float32), high_t.to(torch.float32)
+        self.register_buffer("low", low_t)  # None: no range (not in the state dict)
+        self.register_buffer("high", high_t)
 
     # ----------------------------------------------------------------- construction
 
@@ -250,6 +301,31 @@ class Normalizer(nn.Module):
         return int(self.mean.shape[0])
 
     @property
+    def has_range(self) -> bool:
+        """Whether the data's per-channel range is known (``low`` / ``high``)."""
+        return self.low is not None and self.high is not None
+
+    def normalized_range(self) -> tuple[Tensor, Tensor]:
+        """The data range ``(low, high)`` in normalized units, each (C,); raises without a range."""
+        if self.low is None or self.high is None:
+            raise ConfigError(
+                "this normalizer has no data range (low/high): it was not computed from a dataset "
+                "(the official statistics have none); rebuild it with the dataset's statistics"
+            )
+        return (self.low - self.mean) / self.std, (self.high - self.mean) / self.std
+
+    def with_range(self, low: ArrayLike | Iterable[float], high: ArrayLike | Iterable[float]) -> Normalizer:
+        """A copy with the data range ``low`` / ``high`` (raw units) and the same μ, σ, floor and count."""
+        return Normalizer(
+            self.mean.double().numpy(),
+            self.raw_std.double().numpy(),
+            std_floor=self.std_floor,
+            count=self.count,
+            low=low,
+            high=high,
+        )
+
+    @property
     def floored_channels(self) -> list[int]:
         """Channels whose data σ was below ``std_floor`` (their σ was raised to it)."""
         return torch.nonzero(self.raw_std < self.std_floor).flatten().tolist()
@@ -277,17 +353,19 @@ class Normalizer(nn.Module):
         return self.normalize(x)
 
     def extra_repr(self) -> str:
-        return f"num_channels={self.num_channels}, std_floor={self.std_floor:g}, count={self.count}"
+        return (
+            f"num_channels={self.num_channels}, std_floor={self.std_floor:g}, count={self.count}, "
+            f"range={'yes' if self.has_range else 'no'}"
+        )
 
     # ----------------------------------------------------------------- files
 
     def save(self, path: str | Path) -> Path:
-        """Write ``mean``, ``std``, ``raw_std`` and the floor to a safetensors file atomically."""
+        """Write ``mean``, ``std``, ``raw_std`` (and ``low`` / ``high`` when known) and the floor atomically."""
         path = Path(path)
+        buffers = {"mean": self.mean, "std": self.std, "raw_std": self.raw_std, "low": self.low, "high": self.high}
         tensors = {
-            "mean": self.mean.detach().to("cpu", torch.float32).contiguous(),
-            "std": self.std.detach().to("cpu", torch.float32).contiguous(),
-            "raw_std": self.raw_std.detach().to("cpu", torch.float32).contiguous(),
+            key: value.detach().to("cpu", torch.float32).contiguous() for key, value in buffers.items() if value is not None
         }
         metadata = {
             "format": _FORMAT_TAG,
@@ -322,8 +400,11 @@ class Normalizer(nn.Module):
         if missing:
             raise CheckpointError(f"{path}: missing tensors {missing} (found {sorted(tensors)})")
         mean, std, raw_std = tensors["mean"], tensors["std"], tensors["raw_std"]
+        if ("low" in tensors) != ("high" in tensors):
+            raise CheckpointError(f"{path}: has only one of the tensors 'low' and 'high' (the data range needs both)")
+        ranged = [(key, tensors[key]) for key in ("low", "high") if key in tensors]
         expected = (num_channels,) if num_channels is not None else (mean.numel(),)
-        for key, tensor in (("mean", mean), ("std", std), ("raw_std", raw_std)):
+        for key, tensor in (("mean", mean), ("std", std), ("raw_std", raw_std), *ranged):
             if tuple(tensor.shape) != expected or tensor.ndim != 1:
                 raise CheckpointError(f"{path}: tensor {key!r} has shape {tuple(tensor.shape)}, expected {expected}")
             if not torch.isfinite(tensor).all():
@@ -340,10 +421,15 @@ class Normalizer(nn.Module):
             raise CheckpointError(f"{path}: tensor 'raw_std'[{index}] is negative")
         if not torch.allclose(std, raw_std.clamp_min(std_floor)):
             raise CheckpointError(f"{path}: tensor 'std' is not raw_std floored at {std_floor:g} (file edited?)")
+        if ranged and (tensors["low"] > tensors["high"]).any():
+            channel = int(torch.nonzero(tensors["low"] > tensors["high"])[0, 0])
+            raise CheckpointError(f"{path}: tensor 'low'[{channel}] is above 'high'[{channel}]")
         count = metadata.get("count")
         return cls(
             mean.to(torch.float64).numpy(),
             raw_std.to(torch.float64).numpy(),
             std_floor=std_floor,
             count=int(count) if count is not None and count.isdigit() else None,
+            low=tensors["low"].to(torch.float64).numpy() if ranged else None,
+            high=tensors["high"].to(torch.float64).numpy() if ranged else None,
         )

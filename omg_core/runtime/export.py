@@ -240,6 +240,14 @@ def _metadata(
                 "mean": normalizer.mean.detach().cpu().double().tolist(),
                 "std": normalizer.std.detach().cpu().double().tolist(),
                 "std_floor": normalizer.std_floor,
+                **(
+                    {
+                        "low": normalizer.low.detach().cpu().double().tolist(),
+                        "high": normalizer.high.detach().cpu().double().tolist(),
+                    }
+                    if normalizer.low is not None and normalizer.high is not None
+                    else {}
+                ),
             }
         )
     return metadata
@@ -446,7 +454,9 @@ class OnnxDenoiser:
         if text is None:
             raise CheckpointError(f"{self.path}: exported without normalizer statistics (no omg.normalizer)")
         stats = json.loads(text)
-        return Normalizer(stats["mean"], stats["std"], std_floor=stats["std_floor"])
+        return Normalizer(
+            stats["mean"], stats["std"], std_floor=stats["std_floor"], low=stats.get("low"), high=stats.get("high")
+        )
 
     def check_compatible(self, model: OMGDenoiser) -> None:
         """Raise ExportError unless ``model`` has the exported backbone config and modulation inputs."""

@@ -90,6 +90,20 @@ def _check_ensemble_decay(decay: Any) -> float:
     return float(decay)
 
 
+def _check_clip_x0(clip: Any, normalizer: Normalizer) -> bool:
+    """``clip_x0`` resolved: None is on exactly when the normalizer knows its data's range."""
+    if clip is None:
+        return normalizer.has_range
+    if not isinstance(clip, bool):
+        raise ConfigError(f"clip_x0 must be True, False or None (on when the normalizer has a data range), got {clip!r}")
+    if clip and not normalizer.has_range:
+        raise ConfigError(
+            "clip_x0=True: this checkpoint's normalizer has no data range (low/high), so there is nothing to clip "
+            "to; a normalizer computed by `omg data build` has one (docs/formats.md, normalizer.safetensors)"
+        )
+    return clip
+
+
 def _check_seam_blend(frames: Any) -> int:
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
         raise ConfigError(f"seam_blend_frames must be an int >= 0 (0: no blending), got {frames!r}")
@@ -287,6 +301,7 @@ class OMG:
         onnx: str | os.PathLike | OnnxDenoiser | None = None,
         seam_blend_frames: int = DEFAULT_SEAM_BLEND_FRAMES,
         ensemble_decay: float = DEFAULT_ENSEMBLE_DECAY,
+        clip_x0: bool | None = None,
     ) -> None:
         if not isinstance(model, OMGDenoiser):
             raise ConfigError(f"OMG needs an OMGDenoiser, got {type(model).__name__}")
@@ -307,6 +322,8 @@ class OMG:
             self.onnx = onnx if isinstance(onnx, OnnxDenoiser) else OnnxDenoiser(onnx)
         self.seam_blend_frames = _check_seam_blend(seam_blend_frames)
         self.ensemble_decay = _check_ensemble_decay(ensemble_decay)
+        self.clip_x0 = _check_clip_x0(clip_x0, self.normalizer)
+        self._x0_range = self.normalizer.normalized_range() if self.normalizer.has_range else None
         self._samplers: dict[AccelerationConfig, GuidedSampler] = {}
 
     @classmethod
@@ -321,6 +338,7 @@ class OMG:
         onnx: str | os.PathLike | None = None,
         seam_blend_frames: int = DEFAULT_SEAM_BLEND_FRAMES,
         ensemble_decay: float = DEFAULT_ENSEMBLE_DECAY,
+        clip_x0: bool | None = None,
     ) -> OMG:
         """Load a checkpoint directory or Hugging Face hub id (None: the model shipped in the package).
 
@@ -333,6 +351,9 @@ class OMG:
         ensemble_decay: when plans overlap (executing less than a plan), each executed
             frame averages the plans that cover it, weighted ``exp(-decay * replans ago)``
             (:func:`~omg_core.runtime.streaming.ensemble_plans`; inf: the newest plan only).
+        clip_x0: clamp every denoising step's x0 prediction to the training data's per-channel
+            range (:func:`~omg_core.diffusion.sampling.clip_x0`); None: on when the checkpoint's
+            normalizer records that range (``low`` / ``high``), False: off (the paper).
         """
         from omg_core.model.pretrained import load_pretrained
 
@@ -363,6 +384,7 @@ class OMG:
             onnx=onnx,
             seam_blend_frames=seam_blend_frames,
             ensemble_decay=ensemble_decay,
+            clip_x0=clip_x0,
         )
 
     # ------------------------------------------------------------------ properties
@@ -497,6 +519,7 @@ class OMG:
         guidance: GuidanceSpec,
         acceleration: AccelerationConfig | None,
         seam_blend_frames: int,
+        clip_x0: bool,
     ) -> _Plan:
         begin = time.perf_counter()
         fps, horizon = self.fps, self.horizon
@@ -539,7 +562,11 @@ class OMG:
             recommended=self.recommended_guidance,
         )
         result = self.sampler(acceleration).sample(
-            conditions, guidance=resolved, num_inference_steps=steps, generator=generator
+            conditions,
+            guidance=resolved,
+            num_inference_steps=steps,
+            generator=generator,
+            x0_range=self._x0_range if clip_x0 else None,
         )
         x0 = result.x0[0]  # [1,H,F] -> [H,F] normalized
         raw = self.normalizer.denormalize(x0).double().cpu()
@@ -575,6 +602,7 @@ class OMG:
         acceleration: AccelerationConfig | None = None,
         seam_blend_frames: int | None = None,
         ensemble_decay: float | None = None,
+        clip_x0: bool | None = None,
     ) -> Iterator[StreamChunk]:
         """Online replanning: plan ``plan_seconds``, execute the first ``execute_seconds``, replan; yields chunks.
 
@@ -587,8 +615,10 @@ class OMG:
             from the last executed pose with the velocity implied by the plan's first frame.
         seam_blend_frames: override the pipeline's ``seam_blend_frames`` (0: raw plans).
         ensemble_decay: override the pipeline's ``ensemble_decay`` (inf: the newest plan only).
+        clip_x0: override the pipeline's ``clip_x0`` (data-range clipping of each step's x0).
         """
         blend = self.seam_blend_frames if seam_blend_frames is None else _check_seam_blend(seam_blend_frames)
+        clip = self.clip_x0 if clip_x0 is None else _check_clip_x0(clip_x0, self.normalizer)
         decay = self.ensemble_decay if ensemble_decay is None else _check_ensemble_decay(ensemble_decay)
         timeline = Timeline.coerce(conditions)
         self._check_modalities(timeline.modalities, "stream(conditions=...)")
@@ -629,6 +659,7 @@ class OMG:
             acceleration=acceleration,
             seam_blend_frames=blend,
             ensemble_decay=decay,
+            clip_x0=clip,
         )
 
     def _stream_chunks(
@@ -647,6 +678,7 @@ class OMG:
         acceleration: AccelerationConfig | None,
         seam_blend_frames: int,
         ensemble_decay: float,
+        clip_x0: bool,
     ) -> Iterator[StreamChunk]:
         fps = self.fps
         generator = torch.Generator().manual_seed(int(seed))
@@ -669,6 +701,7 @@ class OMG:
                 guidance=guidance,
                 acceleration=acceleration,
                 seam_blend_frames=seam_blend_frames,
+                clip_x0=clip_x0,
             )
             count = execute_frames if total_frames is None else min(execute_frames, total_frames - frame)
             plans = [(b, q) for b, q in plans if b + q.shape[0] > frame] + [(frame, plan.qpos[:plan_frames])]
@@ -718,6 +751,7 @@ class OMG:
         acceleration: AccelerationConfig | None = None,
         seam_blend_frames: int | None = None,
         ensemble_decay: float | None = None,
+        clip_x0: bool | None = None,
         **modality_inputs: Any,
     ) -> GeneratedMotion:
         """Generate ``seconds`` of motion conditioned on ``modality_inputs`` (keyword = modality name).
@@ -731,6 +765,7 @@ class OMG:
         seam_blend_frames: override the pipeline's ``seam_blend_frames`` (0: raw plans).
         ensemble_decay: override the pipeline's ``ensemble_decay`` (plans overlap only with
             ``execute_seconds`` shorter than the horizon).
+        clip_x0: override the pipeline's ``clip_x0`` (data-range clipping of each step's x0).
         """
         inputs = {name: value for name, value in modality_inputs.items() if value is not None}
         self._check_modalities(list(inputs), "generate()")
@@ -763,6 +798,7 @@ class OMG:
                 acceleration=acceleration,
                 seam_blend_frames=seam_blend_frames,
                 ensemble_decay=ensemble_decay,
+                clip_x0=clip_x0,
             )
         )
         elapsed = time.perf_counter() - begin
@@ -785,6 +821,7 @@ class OMG:
             "acceleration": self.sampler(acc).describe(),
             "seam_blend_frames": self.seam_blend_frames if seam_blend_frames is None else int(seam_blend_frames),
             "ensemble_decay": self.ensemble_decay if ensemble_decay is None else float(ensemble_decay),
+            "clip_x0": self.clip_x0 if clip_x0 is None else bool(clip_x0),
             "plans": [
                 {
                     "start_frame": chunk.start_frame,
