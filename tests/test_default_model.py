@@ -48,7 +48,9 @@ def test_the_model_card_states_data_license_training_and_metrics():
 def test_from_pretrained_without_a_path_generates_upright_finite_motion():
     pipe = OMG.from_pretrained()
     assert sorted(pipe.modalities) == ["human_ref", "text"]
+    assert pipe.normalizer.has_range and pipe.clip_x0  # its normalizer records the data range: x0 is clipped
     motion = pipe.generate(text="a karate front kick", seconds=2.0, steps=10, seed=0)
+    assert motion.meta["clip_x0"] is True
     qpos = np.asarray(motion.qpos)
     assert qpos.shape == (60, 36) and np.isfinite(qpos).all()
     pelvis_height = G1.load().fk(torch.as_tensor(qpos, dtype=torch.float64))[:, 0, 2]  # (60,)

@@ -19,16 +19,20 @@ python "$HERE/openings.py" --base "$WORK/hn-run" --data "$WORK/dataset" --out "$
 # 3. stage it with its recommended guidance (text 1.0: no CFG; 2.5 drifts in long rollouts), then evaluate it
 #    on the held-out clips (val split) exactly as `omg generate` runs it: 2 s reconstruction vs the
 #    repeat-last-frame baseline, 30 s rollouts, and whether the caption is followed from rest
-python "$HERE/ship.py" "$WORK/op-run" --guidance text=1.0 --dest "$WORK/op-ship"
+#    --data adds the training frames' per-channel range to the normalizer: generation clips each step's x0 to it
+python "$HERE/ship.py" "$WORK/op-run" --guidance text=1.0 --data "$WORK/dataset" --dest "$WORK/op-ship"
 omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task human_ref --num-samples 64 --out "$WORK/ev-hr" --json
 omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task text --num-samples 64 --out "$WORK/ev-text" --json
-omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task rollout --num-samples 8 --execute-seconds 0.5 \
-    --no-sim --out "$WORK/ev-roll-ens" --json
-omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task rollout --num-samples 8 --execute-seconds 2.0 \
-    --no-sim --out "$WORK/ev-roll2" --json
+omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task text --num-samples 64 --samples-per-window 8 --no-sim \
+    --out "$WORK/ev-text-k8" --json
+omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task rollout --num-samples 24 --execute-seconds 0.5 \
+    --no-sim --out "$WORK/ev-roll-05" --json
+omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task rollout --num-samples 24 --execute-seconds 2.0 \
+    --no-sim --out "$WORK/ev-roll-2" --json
 python "$HERE/text_openings.py" --model "$WORK/op-ship" --data "$WORK/dataset" --split train --json
 python "$HERE/text_openings.py" --model "$WORK/op-ship" --data "$WORK/dataset" --split val --json
 # 4. copy it into the package (fails over 20 MB)
-python "$HERE/ship.py" "$WORK/op-run" --guidance text=1.0 --base-run "$WORK/hn-run" --eval-dir "$WORK/ev-hr" \
-    --eval-dir "$WORK/ev-text" --eval-dir "$WORK/ev-roll-ens" --eval-dir "$WORK/ev-roll2"
+python "$HERE/ship.py" "$WORK/op-run" --guidance text=1.0 --data "$WORK/dataset" --base-run "$WORK/hn-run" \
+    --eval-dir "$WORK/ev-hr" --eval-dir "$WORK/ev-text" --eval-dir "$WORK/ev-text-k8" --eval-dir "$WORK/ev-roll-05" \
+    --eval-dir "$WORK/ev-roll-2"
 # The shipped default model (omg_core/assets/models/default): see experiments/default_model/MODEL_CARD.md.
