@@ -241,11 +241,14 @@ def multi_draw_metrics(draws: np.ndarray, ref: np.ndarray) -> dict[str, float]:
         final = np.nanmean(errors[:, :, -1], axis=-1)  # (B, K) its error at the last frame
         best = np.nanmin(np.where(np.isfinite(per_draw), per_draw, np.inf), axis=1)  # (B,)
         best_final = np.nanmin(np.where(np.isfinite(final), final, np.inf), axis=1)
-        # APD over ordered pairs k != l, one draw against the others at a time (B, K, K, T, J would not fit)
-        spreads = [
-            np.linalg.norm(np.delete(local, k, axis=1) - local[:, k : k + 1], axis=-1) for k in range(num_draws)
-        ]  # K x (B, K - 1, T, J)
-        apd = np.nanmean(np.stack(spreads))
+        # APD over ordered pairs k != l, one draw against the others at a time: (B, K, K, T, J) would not fit
+        spread_sum, spread_count = 0.0, 0
+        for k in range(num_draws):
+            spread = np.linalg.norm(np.delete(local, k, axis=1) - local[:, k : k + 1], axis=-1)  # (B, K - 1, T, J)
+            finite = np.isfinite(spread)
+            spread_sum += float(spread[finite].sum())
+            spread_count += int(finite.sum())
+        apd = spread_sum / spread_count if spread_count else float("nan")
         mean_draw = np.nanmean(draws, axis=1)  # (B, T, J, 3)
     finite_best = best[np.isfinite(best)]
     finite_final = best_final[np.isfinite(best_final)]
