@@ -457,7 +457,7 @@ def test_clip_x0_clamps_every_steps_prediction_channel_wise() -> None:
     seen: list[torch.Tensor] = []
     sample = ddim_sample(
         _smooth_model, shape, DDIMScheduler(), num_inference_steps=10, generator=torch.Generator().manual_seed(2),
-        x0_range=(low, high), callback=lambda i, t, x_prev, x0_pred: seen.append(x0_pred),
+        x0_projection=lambda x: clip_x0(x, (low, high)), callback=lambda i, t, x_prev, x0_pred: seen.append(x0_pred),
     )
     free = ddim_sample(_smooth_model, shape, DDIMScheduler(), num_inference_steps=10,
                        generator=torch.Generator().manual_seed(2))

@@ -225,6 +225,30 @@ def test_checkpoint_recommended_guidance_reaches_generate(plugin, run_dir, tmp_p
         OMG.from_pretrained(tuned)
 
 
+def test_data_range_projection_clamps_then_ends_on_a_rotation(run_dir):
+    """A short, out-of-range 6D (which decoding would normalize into a large tilt) comes back a rotation whose
+    entries are within the range after the clamp-and-project rounds; other channels are just clamped."""
+    from omg_core.motion.features import ROOT_ROT6D
+    from omg_core.runtime import DataRangeProjection
+
+    base = Normalizer.load(run_dir / "normalizer.safetensors")
+    low, high = base.mean - 2 * base.std, base.mean + 2 * base.std
+    low[ROOT_ROT6D], high[ROOT_ROT6D] = torch.tensor([0.5, -0.5, -0.5, -0.5, 0.5, -0.5]), 1.0
+    normalizer = base.with_range(low, high)
+    projection = DataRangeProjection(normalizer)
+    raw = normalizer.mean.expand(2, 3, 125).clone()
+    raw[..., ROOT_ROT6D] = torch.tensor([0.1, 0.0, 0.9, 0.0, 0.1, 0.9])  # short columns, tilted 80 deg if decoded
+    raw[..., -1] = normalizer.mean[-1] + 5 * normalizer.std[-1]  # a body channel far out of range
+    out = normalizer.denormalize(projection(normalizer.normalize(raw)))
+    columns = out[..., ROOT_ROT6D].reshape(-1, 2, 3)
+    torch.testing.assert_close(columns.norm(dim=-1), torch.ones(6, 2))
+    assert float((columns[:, 0] * columns[:, 1]).sum(-1).abs().max()) < 1e-5
+    assert float(columns[:, 0, 0].min()) >= 0.5 - 1e-3  # the pelvis' forward axis stays within 60 deg of level
+    torch.testing.assert_close(out[..., -1], high[-1].expand(2, 3))
+    with pytest.raises(ConfigError, match="no data range"):
+        DataRangeProjection(base)
+
+
 def test_x0_is_clipped_to_the_data_range_when_the_normalizer_has_one(run_dir, pipe, tmp_path):
     """A normalizer with low/high turns clipping on (every plan's features stay inside the range); without one
     it stays off and clip_x0=True is refused; the guided sampler and the plain DDIM loop clip alike."""
@@ -242,7 +266,15 @@ def test_x0_is_clipped_to_the_data_range_when_the_normalizer_has_one(run_dir, pi
     assert clipped.clip_x0
     motion = clipped.generate(seed=1, steps=STEPS, seconds=3.0)
     assert motion.meta["clip_x0"] is True
-    assert np.abs(motion.features_normalized).max() <= 0.1 + 1e-5  # every executed frame of both plans
+    # Every executed frame of both plans: each channel in the range, the root's 6D a rotation (two orthonormal
+    # columns: the projection ends on a rotation, which may leave the box slightly for those six channels).
+    from omg_core.motion.features import ROOT_ROT6D
+
+    others = np.delete(motion.features_normalized, np.r_[ROOT_ROT6D], axis=-1)
+    assert np.abs(others).max() <= 0.1 + 1e-5
+    columns = motion.features[:, ROOT_ROT6D].reshape(-1, 2, 3)  # (T, 6) -> (T, 2 columns, 3)
+    np.testing.assert_allclose(np.linalg.norm(columns, axis=-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose((columns[:, 0] * columns[:, 1]).sum(-1), 0.0, atol=1e-5)
     free = clipped.generate(seed=1, steps=STEPS, seconds=3.0, clip_x0=False)
     assert free.meta["clip_x0"] is False and np.abs(free.features_normalized).max() > 0.2
     assert not OMG.from_pretrained(narrow, clip_x0=False).clip_x0

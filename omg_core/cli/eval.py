@@ -132,7 +132,7 @@ def evaluate(
         bool | None,
         typer.Option(
             "--clip-x0/--no-clip-x0",
-            help="Clamp each denoising step's x0 to the training data's range (default: the model's; see omg generate).",
+            help="Keep each denoising step's x0 in the training data's range (default: the model's; see omg generate).",
         ),
     ] = None,
     no_sim: Annotated[bool, typer.Option("--no-sim", help="Skip the tracker (no tracker-executed columns).")] = False,

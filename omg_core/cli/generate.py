@@ -223,8 +223,8 @@ def generate(
         bool | None,
         typer.Option(
             "--clip-x0/--no-clip-x0",
-            help="Clamp every denoising step's x0 prediction to the training data's per-channel range "
-            "(default: on when the checkpoint's normalizer records that range).",
+            help="Keep every denoising step's x0 prediction inside the training data's per-channel range, the "
+            "root rotation a rotation (default: on when the checkpoint's normalizer records that range).",
         ),
     ] = None,
     device: Annotated[str, typer.Option("--device", help="torch device (cpu, cuda, cuda:1).")] = "cpu",

@@ -14,7 +14,7 @@ from omg_core.diffusion.guidance import (
     NoGuidanceConfig,
 )
 from omg_core.diffusion.loss import x0_mse
-from omg_core.diffusion.sampling import SamplingCallback, X0Range, clip_x0, ddim_sample
+from omg_core.diffusion.sampling import SamplingCallback, X0Projection, X0Range, clip_x0, ddim_sample
 from omg_core.diffusion.schedule import CosineSchedule, ScheduleConfig
 from omg_core.diffusion.scheduler import DDIMScheduler
 
@@ -35,5 +35,6 @@ __all__ = [
     "ddim_sample",
     "clip_x0",
     "SamplingCallback",
+    "X0Projection",
     "X0Range",
 ]

@@ -16,10 +16,13 @@ from omg_core.diffusion.scheduler import DDIMScheduler
 from omg_core.errors import ConfigError
 from omg_core.model.conditioning import Condition, ModelInputError
 
-__all__ = ["SamplingCallback", "X0Range", "clip_x0", "ddim_sample"]
+__all__ = ["SamplingCallback", "X0Projection", "X0Range", "clip_x0", "ddim_sample"]
 
 X0Range = tuple[Tensor, Tensor]
 """Per-channel ``(low, high)`` bounds of the x0 prediction, each (C,) in the model's (normalized) units."""
+
+X0Projection = Callable[[Tensor], Tensor]
+"""Maps every step's x0 prediction [B,H,C] onto the set of states allowed (e.g. the data's range), same shape."""
 
 
 def clip_x0(x0_pred: Tensor, x0_range: X0Range | None) -> Tensor:
@@ -59,7 +62,7 @@ def ddim_sample(
     batched: bool = True,
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
-    x0_range: X0Range | None = None,
+    x0_projection: X0Projection | None = None,
 ) -> Tensor:
     """Sample x0 of ``shape`` [B,H,C] with DDIM.
 
@@ -73,7 +76,8 @@ def ddim_sample(
     callback: called as ``callback(i, t, x_prev, x0_pred)`` after step i.
     batched: run all guidance branches of a step as one model call.
     dtype, device: of the drawn noise (device defaults to the generator's).
-    x0_range: per-channel (low, high) each step's x0 prediction is clamped to (:func:`clip_x0`); None: off.
+    x0_projection: applied to every step's x0 prediction before the step (e.g. ``lambda x: clip_x0(x, range)``,
+        or :class:`omg_core.runtime.DataRangeProjection`); None: the plain DDIM update.
 
     Returns the x0 prediction of the last step. The scheduler steps to
     abar = 1 after its last timestep, so this equals the final DDIM state.
@@ -96,7 +100,9 @@ def ddim_sample(
     x0_pred = x_t
     for step_index, timestep in enumerate(scheduler.timesteps.tolist()):
         t_batch = torch.full((batch,), timestep, dtype=torch.long, device=x_t.device)
-        x0_pred = clip_x0(guidance.predict(model_fn, x_t, t_batch, conditions, batched=batched), x0_range)
+        x0_pred = guidance.predict(model_fn, x_t, t_batch, conditions, batched=batched)
+        if x0_projection is not None:
+            x0_pred = x0_projection(x0_pred)
         x_t = scheduler.step(x0_pred, timestep, x_t, generator=generator)
         if callback is not None:
             callback(step_index, timestep, x_t, x0_pred)

@@ -34,6 +34,7 @@ from omg_core.motion.rotations import (
     quat_standardize,
     quat_to_matrix,
     quat_to_rot6d,
+    rot6d_to_matrix,
     rot6d_to_quat,
 )
 
@@ -51,6 +52,7 @@ __all__ = [
     "decode",
     "decode_body_positions",
     "encode",
+    "orthonormalize_root_rotation",
     "uncanonicalize_points",
 ]
 
@@ -187,6 +189,20 @@ def decode(x: Tensor, anchor_qpos: Tensor) -> Tensor:
     root_pos = quat_rotate(h, x[..., ROOT_POS]) + p_a[..., None, :]
     root_quat = quat_standardize(quat_normalize(quat_mul(h, rot6d_to_quat(x[..., ROOT_ROT6D]))))
     return torch.cat([root_pos, root_quat, x[..., JOINT_POS]], dim=-1)
+
+
+def orthonormalize_root_rotation(x: Tensor) -> Tensor:
+    """Raw features ``(..., 125)`` with r̃ replaced by the rotation :func:`decode` reads from it (Gram-Schmidt).
+
+    A network's 6D output is rarely two orthonormal columns; decoding normalizes them, which can turn
+    in-range entries (e.g. a short first column) into a much larger tilt than the entries suggest.
+    """
+    if not isinstance(x, Tensor) or x.dim() < 1 or x.shape[-1] != FEATURE_DIM:
+        shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+        raise MotionFormatError(f"features must have shape (..., {FEATURE_DIM}), got {shape}")
+    matrix = rot6d_to_matrix(x[..., ROOT_ROT6D])  # (..., 3, 3), columns
+    rot6d = torch.cat([matrix[..., :, 0], matrix[..., :, 1]], dim=-1)  # (..., 6): column 0, then column 1
+    return torch.cat([x[..., : ROOT_ROT6D.start], rot6d, x[..., ROOT_ROT6D.stop :]], dim=-1)
 
 
 def decode_body_positions(x: Tensor, anchor_qpos: Tensor) -> Tensor:

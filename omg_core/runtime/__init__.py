@@ -17,6 +17,7 @@ from typing import Any
 
 _LAZY = {
     "OMG": "omg_core.runtime.pipeline",
+    "DataRangeProjection": "omg_core.runtime.pipeline",
     "GeneratedMotion": "omg_core.runtime.pipeline",
     "resolve_guidance": "omg_core.runtime.pipeline",
     "Timeline": "omg_core.runtime.streaming",
@@ -36,6 +37,7 @@ _LAZY = {
 __all__ = [
     "OMG",
     "AccelerationConfig",
+    "DataRangeProjection",
     "DiTCacheConfig",
     "GeneratedMotion",
     "GuidedSampler",

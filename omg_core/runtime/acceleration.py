@@ -53,8 +53,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
 from omg_core.diffusion.guidance import HISTORY_KEY, Guidance, GuidancePlan
+from omg_core.diffusion.sampling import X0Projection
 from omg_core.diffusion.scheduler import DDIMScheduler
-from omg_core.diffusion.sampling import X0Range, clip_x0
 from omg_core.errors import ConfigError
 from omg_core.model.conditioning import (
     Condition,
@@ -599,15 +599,15 @@ class GuidedSampler:
         generator: torch.Generator | None = None,
         x_T: Tensor | None = None,
         scheduler: DDIMScheduler | None = None,
-        x0_range: X0Range | None = None,
+        x0_projection: X0Projection | None = None,
     ) -> SampleResult:
         """Sample normalized x0 [B,H,F] for ``conditions`` (which must include ``history`` [B,L,F]).
 
         guidance: how the modalities are combined (default: no CFG).
         generator: draws the starting noise on the CPU (so a seed gives the same
             sample on any device); ``x_T`` [B,H,F] gives it explicitly instead.
-        x0_range: per-channel (low, high) [F] each step's x0 prediction is clamped to
-            (:func:`omg_core.diffusion.sampling.clip_x0`); None: no clipping (the paper).
+        x0_projection: applied to every step's x0 prediction [B,H,F] before the DDIM update
+            (:class:`omg_core.runtime.DataRangeProjection`); None: the paper's plain update.
         """
         if HISTORY_KEY not in conditions:
             raise ModelInputError(f"conditions: missing {HISTORY_KEY!r} (the motion history [B,L,F])")
@@ -639,7 +639,9 @@ class GuidedSampler:
         x0_pred = x_t
         for timestep in scheduler.timesteps.tolist():
             t_batch = torch.full((batch,), timestep, dtype=torch.long, device=device)
-            x0_pred = clip_x0(step_fn(x_t, t_batch), x0_range)
+            x0_pred = step_fn(x_t, t_batch)
+            if x0_projection is not None:
+                x0_pred = x0_projection(x0_pred)
             x_t = scheduler.step(x0_pred.float(), timestep, x_t)
         _sync(device)
         stats.sampling_s = time.perf_counter() - start

@@ -46,6 +46,7 @@ from omg_core.diffusion.guidance import (
     Guidance,
     ModalityGuidanceConfig,
 )
+from omg_core.diffusion.sampling import clip_x0 as clamp_to_range
 from omg_core.errors import CheckpointError, ConfigError, MotionFormatError
 from omg_core.model.conditioning import Condition
 from omg_core.model.denoiser import OMGDenoiser
@@ -69,7 +70,16 @@ from omg_core.runtime.streaming import (
 if TYPE_CHECKING:
     from omg_core.runtime.export import OnnxDenoiser
 
-__all__ = ["DEFAULT_ENSEMBLE_DECAY", "DEFAULT_MODEL_DIR", "DEFAULT_SEAM_BLEND_FRAMES", "OMG", "GeneratedMotion", "GuidanceSpec", "resolve_guidance"]
+__all__ = [
+    "DEFAULT_ENSEMBLE_DECAY",
+    "DEFAULT_MODEL_DIR",
+    "DEFAULT_SEAM_BLEND_FRAMES",
+    "OMG",
+    "DataRangeProjection",
+    "GeneratedMotion",
+    "GuidanceSpec",
+    "resolve_guidance",
+]
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "assets" / "models" / "default"
 """Where the small model shipped inside the package lives (``OMG.from_pretrained()`` loads it)."""
@@ -88,6 +98,30 @@ def _check_ensemble_decay(decay: Any) -> float:
     if isinstance(decay, bool) or not isinstance(decay, (int, float)) or not decay >= 0:
         raise ConfigError(f"ensemble_decay must be a number >= 0 (inf: the newest plan only), got {decay!r}")
     return float(decay)
+
+
+class DataRangeProjection:
+    """Keeps every denoising step's x0 prediction inside the training data (``clip_x0``).
+
+    Each normalized channel is clamped to the data's range (:meth:`Normalizer.normalized_range`) and the
+    root's 6D rotation is put back on the rotations (:func:`features.orthonormalize_root_rotation`), in
+    ``rounds`` alternations ending on a valid rotation. The clamp alone is not enough: decoding
+    normalizes the 6D columns, and clamped but short ones decode into tilts no training frame has.
+    """
+
+    def __init__(self, normalizer: Normalizer, rounds: int = 3) -> None:
+        if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
+            raise ConfigError(f"DataRangeProjection: rounds must be a positive int, got {rounds!r}")
+        self.range = normalizer.normalized_range()  # raises without low / high
+        self.normalizer = normalizer
+        self.rounds = rounds
+
+    def __call__(self, x0: torch.Tensor) -> torch.Tensor:
+        """[B,H,125] normalized x0 -> the same, projected."""
+        for _ in range(self.rounds):
+            clamped = self.normalizer.denormalize(clamp_to_range(x0, self.range))
+            x0 = self.normalizer.normalize(features.orthonormalize_root_rotation(clamped))
+        return x0
 
 
 def _check_clip_x0(clip: Any, normalizer: Normalizer) -> bool:
@@ -323,7 +357,7 @@ class OMG:
         self.seam_blend_frames = _check_seam_blend(seam_blend_frames)
         self.ensemble_decay = _check_ensemble_decay(ensemble_decay)
         self.clip_x0 = _check_clip_x0(clip_x0, self.normalizer)
-        self._x0_range = self.normalizer.normalized_range() if self.normalizer.has_range else None
+        self._x0_projection = DataRangeProjection(self.normalizer) if self.normalizer.has_range else None
         self._samplers: dict[AccelerationConfig, GuidedSampler] = {}
 
     @classmethod
@@ -351,9 +385,9 @@ class OMG:
         ensemble_decay: when plans overlap (executing less than a plan), each executed
             frame averages the plans that cover it, weighted ``exp(-decay * replans ago)``
             (:func:`~omg_core.runtime.streaming.ensemble_plans`; inf: the newest plan only).
-        clip_x0: clamp every denoising step's x0 prediction to the training data's per-channel
-            range (:func:`~omg_core.diffusion.sampling.clip_x0`); None: on when the checkpoint's
-            normalizer records that range (``low`` / ``high``), False: off (the paper).
+        clip_x0: keep every denoising step's x0 prediction inside the training data's per-channel
+            range, the root rotation a rotation (:class:`DataRangeProjection`); None: on when the
+            checkpoint's normalizer records that range (``low`` / ``high``), False: off (the paper).
         """
         from omg_core.model.pretrained import load_pretrained
 
@@ -566,7 +600,7 @@ class OMG:
             guidance=resolved,
             num_inference_steps=steps,
             generator=generator,
-            x0_range=self._x0_range if clip_x0 else None,
+            x0_projection=self._x0_projection if clip_x0 else None,
         )
         x0 = result.x0[0]  # [1,H,F] -> [H,F] normalized
         raw = self.normalizer.denormalize(x0).double().cpu()
