@@ -75,6 +75,13 @@ def test_sinking_tipping_diverging_and_short_rollouts_fail(g1):
     assert details["first_non_upright_frame"][:3] == [first_low, 30, 40]
     assert metrics["finite_rate"] == 0.5 and metrics["upright_rate"] == 0.0
     assert metrics["min_pelvis_height_m"] == pytest.approx(0.10)
+    assert metrics["max_pelvis_height_m"] == pytest.approx(0.79)  # the sinking one's first frame
+    floating = stand.copy()
+    floating[:, 2] += np.linspace(0.0, 1.0, 60)  # rises a metre, still "upright": the max height shows it
+    lifted, lifted_details = rollout_metrics([floating], g1, FPS)
+    assert lifted["upright_rate"] == 1.0
+    assert lifted["max_pelvis_height_m"] == pytest.approx(float(g1.stand_qpos[2]) + 1.0)
+    assert lifted_details["max_pelvis_height_m"] == [pytest.approx(float(g1.stand_qpos[2]) + 1.0)]
     assert metrics["max_torso_tilt_deg"] == pytest.approx(120.0, abs=15.0)  # torso ≈ pelvis tilt + its pitch
     assert details["max_torso_tilt_deg"][2] < 10.0  # NaN frames are left out, not counted as tilt
     # A stricter height threshold makes the standing pose itself fail.

@@ -143,6 +143,7 @@ TASK_COLUMNS: dict[str, list[Column]] = {
         Column("finite_rate", "Finite", "higher", percent=True),
         Column("upright_rate", "Upright", "higher", percent=True),
         Column("min_pelvis_height_m", "Min pelvis height", "higher", unit="m"),
+        Column("max_pelvis_height_m", "Max pelvis height", "lower", unit="m"),
         Column("max_torso_tilt_deg", "Max torso tilt", "lower", unit="deg"),
         *_PHYSICAL,
         Column("target_j_limit_rate", "J-Limit (kinematic)", "lower", percent=True),

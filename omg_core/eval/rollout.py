@@ -112,14 +112,15 @@ def rollout_metrics(
     when a plan goes non-finite) counts as not finite and not upright.
 
     Returns ``(metrics, details)``; metrics: ``finite_rate``, ``upright_rate``,
-    ``min_pelvis_height_m``, ``max_torso_tilt_deg``, ``jerk``, ``c_slide``,
+    ``min_pelvis_height_m``, ``max_pelvis_height_m`` (a rollout floating off the floor stays "upright":
+    this shows it), ``max_torso_tilt_deg``, ``jerk``, ``c_slide``,
     ``target_j_limit_rate`` (J-Limit of the kinematic motion), ``frames``.
     """
     criteria = criteria or UprightCriteria()
     if not sequences:
         raise ConfigError("rollout metrics: no sequences given")
     arrays = [_sequence(q, i) for i, q in enumerate(sequences)]
-    finite, upright, heights, tilts, first_bad = [], [], [], [], []
+    finite, upright, heights, tops, tilts, first_bad = [], [], [], [], [], []
     jerks, jerk_counts, slides, slide_counts = [], [], [], []
     for qpos in arrays:
         complete = expected_frames is None or qpos.shape[0] >= expected_frames
@@ -131,6 +132,7 @@ def rollout_metrics(
         first_bad.append(int(bad[0]) if bad.size else None)
         with np.errstate(invalid="ignore"):
             heights.append(float(np.nanmin(qpos[:, 2])) if rows_finite.any() else float("nan"))
+            tops.append(float(np.nanmax(qpos[:, 2])) if rows_finite.any() else float("nan"))
         tilt = torso_tilt_deg(qpos, g1)
         tilts.append(float(np.nanmax(tilt)) if np.isfinite(tilt).any() else float("nan"))
         bodies = np.full(qpos.shape[:1] + (30, 3), np.nan)
@@ -145,11 +147,13 @@ def rollout_metrics(
         slides.append(shared.contact_sliding(soles, fps) if soles.shape[0] >= 2 else float("nan"))
         slide_counts.append(int(shared.contact_steps(soles, fps).sum()) if soles.shape[0] >= 2 else 0)
     finite_heights = [h for h in heights if math.isfinite(h)]
+    finite_tops = [h for h in tops if math.isfinite(h)]
     finite_tilts = [t for t in tilts if math.isfinite(t)]
     metrics: dict[str, float | None] = {
         "finite_rate": float(np.mean(finite)),
         "upright_rate": float(np.mean(upright)),
         "min_pelvis_height_m": min(finite_heights) if finite_heights else None,
+        "max_pelvis_height_m": max(finite_tops) if finite_tops else None,
         "max_torso_tilt_deg": max(finite_tilts) if finite_tilts else None,
         "jerk": _finite_or_none(_pooled(jerks, jerk_counts)),
         "c_slide": _finite_or_none(_pooled(slides, slide_counts)),
@@ -161,6 +165,7 @@ def rollout_metrics(
         "upright": upright,
         "first_non_upright_frame": first_bad,
         "min_pelvis_height_m": [_finite_or_none(h) for h in heights],
+        "max_pelvis_height_m": [_finite_or_none(h) for h in tops],
         "max_torso_tilt_deg": [_finite_or_none(t) for t in tilts],
         "frames": [int(q.shape[0]) for q in arrays],
         "criteria": criteria.model_dump(),
