@@ -55,13 +55,13 @@ class _EncodeDataset(torch.utils.data.Dataset):
         return len(self.dataset)
 
     def __getitems__(self, indices: list[int]) -> dict[str, Any]:
-        from omg_core.data.windows import gather_rows
+        from omg_core.data.windows import gather_rows, window_rows
         from omg_core.motion import features
         from omg_core.motion.g1 import G1
 
         store = self.dataset.store
-        clip, start, _ = self.dataset.locate(indices)
-        qpos = gather_rows(store, "qpos", store.clip_shard[clip], store.clip_row[clip] + start, store.window_length)
+        clip, start, segment = self.dataset.locate(indices)
+        qpos = gather_rows(store, "qpos", store.clip_shard[clip], window_rows(store, segment, start))
         history = store.history
         x = self.dataset.normalizer.normalize(features.encode(qpos, history - 1, G1.load()))  # (B, L, 125)
         return {"history": x[:, :history], "future": x[:, history:], "qpos": qpos}

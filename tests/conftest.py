@@ -19,6 +19,7 @@ G1_MOVES = SHARED / "data" / "g1-moves"
 G1_MODELS = SHARED / "g1"
 AUDIO_DIR = SHARED / "data" / "audio"
 HUMAN_DIR = SHARED / "data" / "human"
+OFFICIAL_DIR = SHARED / "official"
 
 
 def _require(path: Path) -> Path:
@@ -57,3 +58,9 @@ def audio_dir() -> Path:
 @pytest.fixture(scope="session")
 def human_dir() -> Path:
     return _require(HUMAN_DIR)
+
+
+@pytest.fixture(scope="session")
+def official_dir() -> Path:
+    """Fixtures made by running the official OMG code (README inside)."""
+    return _require(OFFICIAL_DIR)

@@ -105,6 +105,6 @@ def test_acceptance_all_52_g1_moves_clips(
     info = json.loads(stdout)
     assert info["clips"] == 52 and info["rejected"] == 0
     assert info["frames"] == 46583 and info["hours"] == pytest.approx(46583 / 30 / 3600)
-    assert info["windows"] == 46583 - 52 * 69
+    assert info["windows"] == 46583 - 52 * 59  # one window per future start (history clamped)
     assert info["splits"]["train"]["clips"] + info["splits"]["val"]["clips"] == 52
     assert info["modalities"]["text"]["clips"] == 52

@@ -91,12 +91,12 @@ def test_fraction_slices_are_non_overlapping_two_second_futures(dataset: WindowD
     pool = fraction_slices(dataset)
     clip, start, segment = dataset.locate(pool)
     segments = dataset.store.segments
-    offsets = start - segments[segment, 1]
-    assert (offsets % 60 == 0).all()  # the future of slice k starts 10 + 60 k frames into its segment
+    offsets = start + 10 - segments[segment, 1]
+    assert (offsets % 60 == 0).all()  # the future of slice k starts 60 k frames into its segment
     assert (start + 70 <= segments[segment, 2]).all()
     for row in np.unique(segment):
         length = segments[row, 2] - segments[row, 1]
-        assert (segment == row).sum() == (length - 70) // 60 + 1
+        assert (segment == row).sum() == length // 60
     futures = set()
     for c, s in zip(clip.tolist(), start.tolist()):
         frames = {(c, f) for f in range(s + 10, s + 70)}

@@ -124,7 +124,7 @@ def test_segments_can_be_uniform(tmp_path: Path, g1_moves_dir: Path) -> None:
     result = build_dataset([g1_moves_dir / f"{CLIP}.csv"], tmp_path / "d", options)
     store = DatasetStore.open(result.path)
     assert [(int(s), int(e)) for _, s, e, _ in store.segments] == [(0, 90), (90, 180)]
-    assert result.summary["windows"] == 2 * 21
+    assert result.summary["windows"] == 2 * 31  # 90 - 60 + 1 future starts per segment
 
 
 def test_duplicate_clip_ids_are_reported(tmp_path: Path, g1_moves_dir: Path) -> None:

@@ -108,8 +108,11 @@ def test_features_are_normalized_encode_of_the_raw_window(dataset: WindowDataset
     restored = dataset.normalizer.denormalize(motion).double()
     assert (restored - expected).abs().max().item() < 3e-5
     sources = {clip: load_motion(g1_moves_dir / f"{clip}.csv").qpos for clip in CLIPS}
+    _, _, segment = dataset.locate(idx)
     for b, (clip, start) in enumerate(zip(batch["clip"], batch["start"].tolist())):
-        window = sources[clip.split("/")[1]][start : start + 70]
+        first = int(dataset.store.segments[segment[b], 1])
+        frames = np.maximum(np.arange(start, start + 70), first)  # history clamped at the segment's start
+        window = sources[clip.split("/")[1]][frames]
         np.testing.assert_array_equal(batch["qpos"][b].numpy(), window)
     raw = WindowDataset(dataset.store, normalize=False).get_batch(idx)
     unnormalized = torch.cat([raw["history"], raw["future"]], dim=1).double()
@@ -120,14 +123,15 @@ def test_features_are_normalized_encode_of_the_raw_window(dataset: WindowDataset
 def test_windows_are_exhaustive_and_never_cross_a_segment(dataset: WindowDataset) -> None:
     store = dataset.store
     segments = store.segments
-    expected = int(sum(max(0, end - start - 69) for _, start, end, _ in segments))
+    expected = int(sum(max(0, end - start - 59) for _, start, end, _ in segments))  # future starts
     assert len(dataset) == expected
     batch = _all(dataset)
     pairs = list(zip(batch["clip"], batch["start"].tolist()))
     assert len(set(pairs)) == len(pairs)
     for clip, start in pairs:
         number = store.clip_index[clip]
-        inside = [(s, e) for c, s, e, _ in segments if c == number and s <= start and start + 70 <= e]
+        future = start + 10
+        inside = [(s, e) for c, s, e, _ in segments if c == number and s <= future and future + 60 <= e]
         assert inside, (clip, start)
     # The annotated clip: spans [0, 90) and [120, 195); the 30- and 2-frame gaps are dropped.
     annotated = store.clip_index[f"moves/{ANNOTATED}"]
@@ -150,7 +154,7 @@ def test_captions_follow_segments_and_are_chosen_deterministically(dataset: Wind
                 assert text in first_span
                 seen.add(text)
             else:
-                assert start >= 120 and text == "a karate kick"
+                assert start + 10 >= 120 and text == "a karate kick"
         else:
             assert text in captions[name]["captions"]
     assert seen == first_span  # every caption of a segment gets used

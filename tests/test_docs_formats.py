@@ -58,10 +58,10 @@ def test_feature_channel_slices_match_the_code(doc: str) -> None:
     assert f"`FEATURE_DIM` = {features.FEATURE_DIM}" in section
     assert f"`{features.FEATURE_LAYOUT}`" in section
     assert features.FEATURE_LAYOUT == OFFICIAL_FEATURE_LAYOUT
-    # The 6D column order the doc states: matrix column 0 (R00, R10, R20), then column 1.
+    # The 6D order the doc states: matrix row 0 (R00, R01, R02), then row 1 (the official codec's).
     rot6d = [n.split(".")[1] for n in features.CHANNEL_NAMES[features.ROOT_ROT6D]]
-    assert "(R00, R10, R20) then column 1 (R01, R11, R21)" in section
-    assert rot6d == ["R00", "R10", "R20", "R01", "R11", "R21"]
+    assert "row 0 (R00, R01, R02) then row 1 (R10, R11, R12)" in section
+    assert rot6d == ["R00", "R01", "R02", "R10", "R11", "R12"]
 
 
 def test_joint_and_link_table_matches_the_code(doc: str) -> None:

@@ -204,21 +204,21 @@ def test_features_resemble_the_official_statistics(windows: torch.Tensor, g1_mod
     assert (mean[diagonal] > 0.8).all() and (ours_mean[diagonal] > 0.8).all()
 
 
-def test_rot6d_channels_are_matrix_columns(windows: torch.Tensor) -> None:
-    """r̃ = [R[:, 0], R[:, 1]] (the paper's convention): a forward-leaning pelvis has R20 < 0."""
+def test_rot6d_channels_are_matrix_rows(windows: torch.Tensor) -> None:
+    """r̃ = [R[0, :], R[1, :]] (the official codec's convention): a forward-leaning pelvis has R02 > 0."""
     x = features.encode(windows, anchor=9)
     quat = R.quat_normalize(windows[..., 3:7])
     mats = R.quat_to_matrix(R.quat_mul(R.quat_conjugate(R.quat_heading(quat[:, 9:10])), quat))
-    torch.testing.assert_close(x[..., 3:6], mats[..., :, 0])
-    torch.testing.assert_close(x[..., 6:9], mats[..., :, 1])
+    torch.testing.assert_close(x[..., 3:6], mats[..., 0, :])
+    torch.testing.assert_close(x[..., 6:9], mats[..., 1, :])
     # r̃ and j̃ describe the same pelvis: the hip pitch links hang at a fixed offset in the pelvis frame.
     links = x[..., features.BODY_POS].reshape(x.shape[:-1] + (29, 3))
     pelvis_rot = R.rot6d_to_matrix(x[..., features.ROOT_ROT6D])
     offset = torch.tensor([0.0, 0.064452, -0.1027], dtype=F64)  # left_hip_pitch_link in the pelvis frame
     hip = links[..., features.LINK_NAMES.index("left_hip_pitch_link"), :] - x[..., features.ROOT_POS]
     torch.testing.assert_close(hip, (pelvis_rot @ offset[:, None])[..., 0])
-    # The g1-moves performers lean forward: hips behind the pelvis origin, R20 = -sin(pitch) < 0.
-    assert hip[..., 0].mean() < 0 and x[..., 5].mean() < 0
+    # The g1-moves performers lean forward: hips behind the pelvis origin, R02 = sin(pitch) > 0.
+    assert hip[..., 0].mean() < 0 and x[..., 5].mean() > 0
 
 
 # --------------------------------------------------------------------------- errors, gradients, robots

@@ -127,11 +127,11 @@ def test_standardize_picks_nonnegative_w() -> None:
 # --------------------------------------------------------------------------- 6D representation
 
 
-def test_rot6d_is_first_two_columns() -> None:
+def test_rot6d_is_first_two_rows() -> None:
     mat = R.quat_to_matrix(random_quats(8, seed=11))
     d6 = R.matrix_to_rot6d(mat)
-    torch.testing.assert_close(d6[..., :3], mat[..., :, 0])
-    torch.testing.assert_close(d6[..., 3:], mat[..., :, 1])
+    torch.testing.assert_close(d6[..., :3], mat[..., 0, :])
+    torch.testing.assert_close(d6[..., 3:], mat[..., 1, :])
 
 
 def test_rot6d_round_trip() -> None:
@@ -147,8 +147,10 @@ def test_rot6d_to_matrix_orthonormalizes_any_input() -> None:
     eye = torch.eye(3, dtype=F64).expand(100, 3, 3)
     torch.testing.assert_close(mat.transpose(-1, -2) @ mat, eye)
     torch.testing.assert_close(torch.linalg.det(mat), torch.ones(100, dtype=F64))
-    # Gram-Schmidt keeps the first column's direction.
-    torch.testing.assert_close(mat[..., :, 0], d6[..., :3] / d6[..., :3].norm(dim=-1, keepdim=True))
+    # Gram-Schmidt keeps the first row's direction, and the second row stays in the rows' plane.
+    torch.testing.assert_close(mat[..., 0, :], d6[..., :3] / d6[..., :3].norm(dim=-1, keepdim=True))
+    normal = torch.linalg.cross(d6[..., :3], d6[..., 3:])
+    torch.testing.assert_close((mat[..., 1, :] * normal).sum(-1), torch.zeros(100, dtype=F64))
 
 
 # --------------------------------------------------------------------------- axis-angle

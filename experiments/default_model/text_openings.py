@@ -25,13 +25,17 @@ HISTORY, HORIZON = 10, 60
 
 
 def openings(data: Path, split: str) -> list[dict]:
-    """Per clip of ``split``: its id, a caption (the dataset's choice) and the first HISTORY + HORIZON frames of qpos."""
+    """Per clip of ``split``: its id, a caption (the dataset's choice) and its opening window's qpos.
+
+    The opening window's future starts at the clip's first frame, which is also its whole (clamped) history:
+    the robot starts from rest in the clip's first pose.
+    """
     from omg_core.data import WindowDataset
 
     dataset = WindowDataset(data, split=split)
     indices = np.arange(len(dataset), dtype=np.int64)
     clips, start, _ = dataset.locate(indices)
-    firsts = [int(indices[(clips == clip) & (start == 0)][0]) for clip in np.unique(clips)]
+    firsts = [int(indices[clips == clip][np.argmin(start[clips == clip])]) for clip in np.unique(clips)]
     batch = dataset.get_batch(firsts)
     return [
         {"clip": batch["clip"][i], "caption": batch["text"][i], "qpos": batch["qpos"][i].double().numpy()}

@@ -6,9 +6,10 @@ materialized. We shuffle this pool with a fixed random seed and keep the first
 specified percentage as the training set."
 
 Here a slice is the future of one training window: segment ``s`` yields the
-non-overlapping slices ``[s.start + h + k·n, s.start + h + (k+1)·n)`` (``h``
-history frames, ``n`` = ``slice_frames``, default the future horizon = 2 s),
-each the future of the window starting at ``s.start + k·n``. The pool is
+non-overlapping slices ``[s.start + k·n, s.start + (k+1)·n)`` (``n`` =
+``slice_frames``, default the future horizon = 2 s), each the future of a
+window whose history precedes it (clamped at the segment's start, as every
+window's is). The pool is
 ordered by (segment, k), permuted with ``numpy.random.default_rng(seed)``, and
 the first ``round(p · N)`` slices are kept. Subsets with one seed are nested:
 a smaller ``p`` keeps a prefix of a larger one's slices.

@@ -46,7 +46,7 @@ from omg_core.data.store import (
 )
 from omg_core.data.validate import BuildReport, DroppedSegment, apply_joint_limits, check_jumps, rejection_from_error
 from omg_core.errors import MotionFormatError
-from omg_core.motion.features import FEATURE_DIM
+from omg_core.motion.features import FEATURE_CODEC, FEATURE_DIM
 from omg_core.motion.g1 import G1
 from omg_core.motion.io import atomic_write
 from omg_core.motion.validation import ValidationReport
@@ -191,6 +191,7 @@ def _item_key(item: SourceItem, hashes: _Hashes, options: BuildOptions, robot_sh
         "extra": item.extra,
         "options": options.clip_key(),
         "robot": robot_sha,
+        "feature_codec": FEATURE_CODEC,  # staged world features hold the root 6D in this convention
     }
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode("utf-8")).hexdigest()[:32]
 
@@ -300,8 +301,9 @@ def build_dataset(
             "seed": options.seed,
             "val_fraction": options.val_fraction,
         },
-        "world_features": "[root pos, root rot6d, 29 joints, 29 FK link positions] in the world frame, "
+        "world_features": "[root pos, root rot6d (rows 0, 1), 29 joints, 29 FK link positions] in the world frame, "
         "125 channels in the canonical feature layout; canonicalized per window at load time",
+        "feature_codec": FEATURE_CODEC,
     }
     write_dataset(
         out,
@@ -348,7 +350,7 @@ def _segment_all(
             text_spans=spans,
             phrase_cuts=tuple(meta["phrase_cuts"]),
             options=options.segment,
-            min_frames=options.window.length,
+            min_frames=options.window.future,  # the history is clamped at the segment's start
         )
         for segment in kept:
             caption_set = -1

@@ -103,7 +103,10 @@ class SegmentOptions(BaseModel):
 
 
 class WindowOptions(BaseModel):
-    """Training window geometry: ``history`` frames then ``future`` frames, anchored at the last history frame."""
+    """Training window geometry: ``history`` frames then ``future`` frames, anchored at the last history frame.
+
+    A segment needs only ``future`` frames: a window's history is clamped at the segment's first frame.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -153,5 +156,5 @@ class BuildOptions(BaseModel):
             "fps": self.fps,
             "source_fps": self.source_fps,
             "validation": self.validation.model_dump(mode="json"),
-            "min_frames": self.window.length,
+            "min_frames": self.window.future,
         }

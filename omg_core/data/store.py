@@ -75,7 +75,9 @@ __all__ = [
 ]
 
 FORMAT = "omg-dataset"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# Version 1 stored the root 6D as the rotation's first two columns; 2 stores the official codec's rows.
+_FORMAT_CHANGES = {1: "its world features hold the root 6D as matrix columns, not the official codec's rows"}
 MANIFEST_FILE = "manifest.json"
 CLIPS_FILE = "clips.json"
 SEGMENTS_FILE = "segments.npy"
@@ -140,7 +142,11 @@ def shard_name(kind: str, index: int) -> str:
 
 
 def window_counts(lengths: np.ndarray, window: int, stride: int = 1) -> np.ndarray:
-    """Windows of ``window`` frames at ``stride`` in segments of ``lengths`` frames: ``max(0, (L − w) // s + 1)``."""
+    """Windows of ``window`` frames at ``stride`` in segments of ``lengths`` frames: ``max(0, (L − w) // s + 1)``.
+
+    A training window needs its *future* frames inside the segment (``window`` = H); its history is
+    clamped at the segment's first frame, as the official dataset does.
+    """
     lengths = np.asarray(lengths, dtype=np.int64)
     return np.where(lengths >= window, (lengths - window) // stride + 1, 0)
 
@@ -209,8 +215,9 @@ class DatasetStore:
             raise DatasetError(f"{manifest_path}: field 'format' is not {FORMAT!r}: not an OMG dataset")
         version = manifest.get("format_version")
         if version != FORMAT_VERSION:
+            why = f" ({_FORMAT_CHANGES[version]}): rebuild it with `omg data build`" if version in _FORMAT_CHANGES else ""
             raise DatasetError(
-                f"{manifest_path}: format_version {version!r}, this omg ({__version__}) reads {FORMAT_VERSION}"
+                f"{manifest_path}: format_version {version!r}, this omg ({__version__}) reads {FORMAT_VERSION}{why}"
             )
         if manifest.get("complete") is not True:
             raise DatasetIncompleteError(f"{manifest_path}: the manifest does not mark the dataset complete")
@@ -314,7 +321,7 @@ class DatasetStore:
     def summary(self) -> dict[str, Any]:
         """Clips, hours, windows, modalities, split sizes and rejections (what ``omg data info`` shows)."""
         seg_clip, seg_len = self.segments[:, 0], self.segments[:, 2] - self.segments[:, 1]
-        windows = window_counts(seg_len, self.window_length)
+        windows = window_counts(seg_len, self.future)
         splits = {}
         for number, name in enumerate(SPLITS):
             clips = self.clip_split == number

@@ -1,9 +1,14 @@
 """Training windows: exhaustive stride-1 enumeration and batched, vectorized assembly.
 
-A window is ``history + future`` consecutive frames (10 + 60 by default) inside
-one segment; window ``i`` of a split is ``(segment, start)`` found by binary
-search over cumulative per-segment counts — nothing is materialized, and a
-window is only a row range of a memory-mapped shard.
+A window is ``history + future`` frames (10 + 60 by default) of one segment:
+its H future frames lie inside the segment, and its history frames are the L
+frames before them, **clamped at the segment's first frame** — the official
+dataset's rule ``prev[i] = max(first, s − L + i)``, so a window whose future
+starts at the segment's first frame has that frame repeated as its whole
+history (a robot starting from rest). Window ``i`` of a split is
+``(segment, start)`` found by binary search over cumulative per-segment
+counts — nothing is materialized, and a window is only a few row indices into
+memory-mapped shards (:func:`window_rows`).
 
 Batches are built in one vectorized step (:meth:`WindowDataset.get_batch`):
 gather the rows of all windows from the shards, canonicalize them by their
@@ -23,7 +28,8 @@ Batch keys (the trainer's contract): ``history`` [B,10,125], ``future`` [B,60,12
 the dataset has audio features anywhere), ``human_ref`` [B,60,66] canonicalized
 by the same anchor + ``human_ref_mask`` bool [B,60] (if it has human
 references anywhere), ``clip`` list[str], ``start`` int64 [B] (clip frame of
-the window's first history frame), ``source`` list[str].
+the window's first history frame before clamping: ``s − L`` for future start
+``s``, so it can precede the segment), ``source`` list[str].
 
 Captions: a segment may have several. By default sample ``i`` of epoch ``e``
 uses caption ``splitmix64(seed, e, i) mod n`` — deterministic, identical in
@@ -56,6 +62,8 @@ __all__ = [
     "collate_windows",
     "feature_statistics",
     "gather_rows",
+    "window_frames",
+    "window_rows",
     "normalizer_with_data_range",
 ]
 
@@ -77,7 +85,7 @@ class WindowIndex:
             raise ConfigError(f"stride must be >= 1, got {stride}")
         self.store, self.split, self.stride = store, split, stride
         segments = store.segments
-        counts = window_counts(segments[:, 2] - segments[:, 1], store.window_length, stride)
+        counts = window_counts(segments[:, 2] - segments[:, 1], store.future, stride)
         keep = counts > 0
         if split != "all" and len(segments):
             keep &= store.clip_split[segments[:, 0]] == SPLITS.index(split)
@@ -89,7 +97,7 @@ class WindowIndex:
         return int(self.offsets[-1])
 
     def locate(self, indices: np.ndarray | Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-        """Window indices (B,) -> (segment row (B,), clip-relative start frame (B,))."""
+        """Window indices (B,) -> (segment row (B,), clip-relative first history frame before clamping (B,))."""
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)  # any shape -> (B,)
         total = len(self)
         if idx.size and (idx.min() < -total or idx.max() >= total):
@@ -98,35 +106,68 @@ class WindowIndex:
         idx = np.where(idx < 0, idx + total, idx)
         position = np.searchsorted(self.offsets, idx, side="right") - 1
         segment = self.segment_ids[position]
-        start = self.store.segments[segment, 1] + (idx - self.offsets[position]) * self.stride
-        return segment, start
+        future_start = self.store.segments[segment, 1] + (idx - self.offsets[position]) * self.stride
+        return segment, future_start - self.store.history
 
     def segment_windows(self, position: int) -> range:
         """Window indices of the ``position``-th segment of this split."""
         return range(int(self.offsets[position]), int(self.offsets[position + 1]))
 
 
-def gather_rows(
-    store: DatasetStore, kind: str, shards: np.ndarray, rows: np.ndarray, length: int, out: Tensor | None = None
-) -> Tensor:
-    """Rows ``rows[b] .. rows[b] + length`` of shard ``shards[b]`` of ``kind`` -> tensor (B, length, ...).
+def window_frames(start: np.ndarray, first: np.ndarray | int, length: int) -> np.ndarray:
+    """Clip frames (B, length) of windows whose unclamped first history frame is ``start`` (B,).
 
-    Written into ``out`` (contiguous, the right shape and dtype) when given.
+    Frame ``max(first, start + k)``: history frames before ``first`` (the segment's, or the clip's, first
+    frame) repeat it — the official dataset's ``prev[i] = clamp(s − L + i, 0, T − 1)`` for future start ``s``.
     """
-    offsets = np.arange(length, dtype=np.int64)
+    start = np.asarray(start, dtype=np.int64).reshape(-1)
+    first = np.broadcast_to(np.asarray(first, dtype=np.int64), start.shape)
+    return np.maximum(start[:, None] + np.arange(length, dtype=np.int64), first[:, None])  # (B, length)
+
+
+def window_rows(store: DatasetStore, segment: np.ndarray, start: np.ndarray, length: int | None = None) -> np.ndarray:
+    """Shard rows (B, length) of windows ``(segment, start)`` (as :meth:`WindowIndex.locate` gives them).
+
+    The first ``length`` frames (default: the whole window, L + H) of :func:`window_frames`, clamped at
+    the segment's first frame.
+    """
+    length = store.window_length if length is None else length
+    frames = window_frames(start, store.segments[segment, 1], length)
+    return store.clip_row[store.segments[segment, 0]][:, None] + frames  # (B, length)
+
+
+def gather_rows(
+    store: DatasetStore,
+    kind: str,
+    shards: np.ndarray,
+    rows: np.ndarray,
+    length: int | None = None,
+    out: Tensor | None = None,
+) -> Tensor:
+    """Rows of shard ``shards[b]`` of ``kind`` -> tensor (B, W, ...).
+
+    ``rows`` is (B, W) explicit row indices (e.g. :func:`window_rows`), or (B,) first rows of ``length``
+    consecutive rows each. Written into ``out`` (contiguous, the right shape and dtype) when given.
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    if rows.ndim == 1:
+        if length is None:
+            raise ValueError("gather_rows: give (B, W) rows, or (B,) first rows and a length")
+        rows = rows[:, None] + np.arange(length, dtype=np.int64)  # (B,) -> (B, length)
+    batch, width = rows.shape
     first = store.shard(kind, int(shards[0]) if shards.size else 0)
-    shape = (rows.size, length) + first.shape[1:]
+    shape = (batch, width) + first.shape[1:]
     if out is None:
         out = torch.from_numpy(np.empty(shape, dtype=first.dtype))
     target = out.numpy()
     if shards.size and (shards == shards[0]).all():
-        flat = target.reshape((rows.size * length,) + first.shape[1:])  # (B, length, ...) -> (B * length, ...)
+        flat = target.reshape((batch * width,) + first.shape[1:])  # (B, W, ...) -> (B * W, ...)
         # mode="clip" writes straight into ``out`` (mode="raise" buffers); rows come from validated windows
-        np.take(first, (rows[:, None] + offsets).reshape(-1), axis=0, out=flat, mode="clip")
+        np.take(first, rows.reshape(-1), axis=0, out=flat, mode="clip")
         return out
     for shard in np.unique(shards):
         members = np.flatnonzero(shards == shard)
-        target[members] = np.take(store.shard(kind, int(shard)), rows[members][:, None] + offsets, axis=0)
+        target[members] = np.take(store.shard(kind, int(shard)), rows[members], axis=0)
     return out
 
 
@@ -271,11 +312,11 @@ class WindowDataset(Dataset):
         clip, start, segment = self.locate(idx)
         idx = np.where(idx < 0, idx + len(self), idx)
         shard = store.clip_shard[clip]
-        row = store.clip_row[clip] + start  # (B,) first row of each window
+        rows = window_rows(store, segment, start)  # (B, L + H): history clamped at the segment's start
         length, history, future = self.history + self.future, self.history, self.future
         size = idx.size
-        world = gather_rows(store, "world", shard, row, length)  # (B, L, 125) float32, scratch
-        qpos = gather_rows(store, "qpos", shard, row, length, _empty((size, length, 36), torch.float32))
+        world = gather_rows(store, "world", shard, rows)  # (B, L + H, 125) float32, scratch
+        qpos = gather_rows(store, "qpos", shard, rows, out=_empty((size, length, 36), torch.float32))
         anchor = qpos[:, history - 1].clone()  # (B, 36): the last history frame
         motion = self._motion(world, anchor, out=_empty((size, length, FEATURE_DIM), torch.float32))
         del world
@@ -288,7 +329,7 @@ class WindowDataset(Dataset):
             "text": text,
             "text_mask": text_mask,
         }
-        future_row = row + history
+        future_row = rows[:, history]  # (B,) first future row; the future is never clamped
         if store.has_audio:
             batch["audio"] = gather_rows(
                 store, "audio", shard, future_row, future, _empty((size, future, 35), torch.float32)
@@ -341,13 +382,13 @@ def feature_statistics(
         chosen = np.arange(total, dtype=np.int64)
     canonicalize = motion_canonicalizer()
     accumulator = FeatureStatsAccumulator(FEATURE_DIM)
-    history, length = store.history, store.window_length
+    history = store.history
     for begin in range(0, chosen.size, batch_size):
         segment, start = index.locate(chosen[begin : begin + batch_size])
-        clip = store.segments[segment, 0]
-        shard, row = store.clip_shard[clip], store.clip_row[clip] + start
-        world = gather_rows(store, "world", shard, row, length)  # (b, L, 125)
-        anchor = gather_rows(store, "qpos", shard, row + history - 1, 1)[:, 0]  # (b, 36)
+        shard = store.clip_shard[store.segments[segment, 0]]
+        rows = window_rows(store, segment, start)  # (b, L + H)
+        world = gather_rows(store, "world", shard, rows)  # (b, L + H, 125)
+        anchor = gather_rows(store, "qpos", shard, rows[:, history - 1 : history])[:, 0]  # (b, 36)
         accumulator.update(canonicalize(world, anchor))
     return accumulator, int(chosen.size)
 

@@ -33,6 +33,7 @@ from omg_core._version import __version__
 from omg_core.errors import CheckpointError, OMGError
 from omg_core.model.config import PRESETS, MotionDiTConfig
 from omg_core.model.denoiser import OMGDenoiser
+from omg_core.motion.features import FEATURE_CODEC
 from omg_core.motion.normalizer import Normalizer
 from omg_core.plugins.manager import AnyModalityConfig
 
@@ -63,6 +64,9 @@ class CheckpointConfig(BaseModel):
     format_version: int = Field(FORMAT_VERSION, ge=1, description="Layout version of the checkpoint directory.")
     omg_version: str = Field(__version__, description="omg version that wrote the checkpoint.")
     preset: str | None = Field(None, description="Backbone preset the config was derived from, if any.")
+    feature_codec: Literal[FEATURE_CODEC] = Field(  # type: ignore[valid-type]
+        FEATURE_CODEC, description="Convention of the 125-D features the model reads and writes (the official codec's)."
+    )
     backbone: MotionDiTConfig
     modalities: list[AnyModalityConfig] = Field(default_factory=list)
     fps: float = Field(30.0, gt=0, description="Motion frame rate the model was trained at.")
@@ -196,6 +200,8 @@ def read_checkpoint_config(directory: Path) -> CheckpointConfig:
             f"{config_path}: format_version {raw['format_version']} is newer than this omg ({__version__}) "
             f"supports ({FORMAT_VERSION}); upgrade omg"
         )
+    if isinstance(raw, dict) and raw.get("feature_codec") != FEATURE_CODEC:
+        raise CheckpointError(_codec_message(config_path, raw.get("feature_codec")))
     try:
         return CheckpointConfig.model_validate(raw)
     except ValidationError as exc:
@@ -205,6 +211,18 @@ def read_checkpoint_config(directory: Path) -> CheckpointConfig:
         raise CheckpointError(f"{config_path}: invalid checkpoint config: {problems}") from exc
     except OMGError as exc:  # e.g. a modality whose plugin is not installed
         raise CheckpointError(f"{config_path}: {exc}") from exc
+
+
+def _codec_message(config_path: Path, found: object) -> str:
+    if found is None:
+        return (
+            f"{config_path}: no 'feature_codec': this checkpoint was trained on omg's earlier feature convention "
+            "(root 6D = the first two columns of the rotation), which this omg no longer reads — its root would "
+            f"decode wrongly. This omg uses the official OMG codec ({FEATURE_CODEC!r}: rows). Retrain it on a "
+            "dataset rebuilt with `omg data build` (an older run resumes with `omg train --data NEW --out NEW_RUN`), "
+            "or use an official checkpoint (`omg import official`)"
+        )
+    return f"{config_path}: feature_codec {found!r} is not one this omg reads ({FEATURE_CODEC!r})"
 
 
 def _load_tensors(path: Path) -> dict[str, torch.Tensor]:

@@ -5,7 +5,7 @@ A frame of G1 motion, ``qpos36 = [p (3), q wxyz (4), θ (29)]``, becomes::
     x = [ p̃ (3) | r̃ (6) | θ (29) | j̃ (29 x 3) ]            (125 channels)
 
     p̃ = h_a⁻¹ ⊗ (p − p_a)          root position in the anchor's canonical frame
-    r̃ = rot6d(h_a⁻¹ ⊗ q)           root orientation, first two columns of its matrix
+    r̃ = rot6d(h_a⁻¹ ⊗ q)           root orientation, first two rows of its matrix
     j̃ = h_a⁻¹ ⊗ (j − p_a)          the 29 non-root FK bodies (``BODY_NAMES[1:]``)
 
 where ``(p_a, q_a)`` is the anchor frame's root state and ``h_a`` the yaw-only
@@ -26,6 +26,7 @@ from torch import Tensor
 from omg_core.errors import MotionFormatError
 from omg_core.motion.g1 import BODY_NAMES, G1, JOINT_NAMES, NUM_JOINTS, QPOS_DIM
 from omg_core.motion.rotations import (
+    matrix_to_rot6d,
     quat_conjugate,
     quat_heading,
     quat_mul,
@@ -40,6 +41,7 @@ from omg_core.motion.rotations import (
 
 __all__ = [
     "BODY_POS",
+    "FEATURE_CODEC",
     "CHANNEL_NAMES",
     "FEATURE_DIM",
     "FEATURE_LAYOUT",
@@ -63,7 +65,7 @@ NUM_LINKS = len(LINK_NAMES)
 ROOT_POS = slice(0, 3)
 """p̃: root position in the anchor frame (m)."""
 ROOT_ROT6D = slice(3, 9)
-"""r̃: root orientation in the anchor frame, 6D (columns 0 and 1 of the rotation matrix)."""
+"""r̃: root orientation in the anchor frame, 6D (rows 0 and 1 of the rotation matrix: R00 R01 R02 R10 R11 R12)."""
 JOINT_POS = slice(9, 9 + NUM_JOINTS)
 """θ: the 29 joint angles (rad), in ``JOINT_NAMES`` order."""
 BODY_POS = slice(9 + NUM_JOINTS, 9 + NUM_JOINTS + 3 * NUM_LINKS)
@@ -72,11 +74,19 @@ FEATURE_DIM = BODY_POS.stop
 assert FEATURE_DIM == 125
 
 FEATURE_LAYOUT = "root_pos_local+root_rot_local_rot6d_6+joint_dof_29+body_link_pos_local_29x3"
+
+FEATURE_CODEC = "official-rot6d-rows"
+"""The feature convention, recorded in every checkpoint, dataset and export: the official OMG codec's.
+
+Root 6D = the first two *rows* of the anchor-local root rotation (Gram–Schmidt over rows on decode), and
+training windows whose history is clamped at the start of their clip. Checkpoints without it were trained
+on omg's earlier convention (the first two columns), which decodes to a different root orientation.
+"""
 """Layout string of the official OMG feature statistics (``g1_125d_stats.json: feature``)."""
 
 CHANNEL_NAMES: tuple[str, ...] = (
     tuple(f"root_pos_local.{a}" for a in "xyz")
-    + tuple(f"root_rot_local_rot6d.R{row}{col}" for col in range(2) for row in range(3))
+    + tuple(f"root_rot_local_rot6d.R{row}{col}" for row in range(2) for col in range(3))
     + tuple(f"joint_dof.{name}" for name in JOINT_NAMES)
     + tuple(f"body_link_pos_local.{body}.{a}" for body in LINK_NAMES for a in "xyz")
 )
@@ -194,14 +204,13 @@ def decode(x: Tensor, anchor_qpos: Tensor) -> Tensor:
 def orthonormalize_root_rotation(x: Tensor) -> Tensor:
     """Raw features ``(..., 125)`` with r̃ replaced by the rotation :func:`decode` reads from it (Gram-Schmidt).
 
-    A network's 6D output is rarely two orthonormal columns; decoding normalizes them, which can turn
-    in-range entries (e.g. a short first column) into a much larger tilt than the entries suggest.
+    A network's 6D output is rarely two orthonormal rows; decoding normalizes them, which can turn
+    in-range entries (e.g. a short first row) into a much larger tilt than the entries suggest.
     """
     if not isinstance(x, Tensor) or x.dim() < 1 or x.shape[-1] != FEATURE_DIM:
         shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
         raise MotionFormatError(f"features must have shape (..., {FEATURE_DIM}), got {shape}")
-    matrix = rot6d_to_matrix(x[..., ROOT_ROT6D])  # (..., 3, 3), columns
-    rot6d = torch.cat([matrix[..., :, 0], matrix[..., :, 1]], dim=-1)  # (..., 6): column 0, then column 1
+    rot6d = matrix_to_rot6d(rot6d_to_matrix(x[..., ROOT_ROT6D]))  # (..., 6): rows 0 and 1 of the rotation
     return torch.cat([x[..., : ROOT_ROT6D.start], rot6d, x[..., ROOT_ROT6D.stop :]], dim=-1)
 
 

@@ -3,8 +3,9 @@
 Conventions (used everywhere in OMG):
 - quaternions are **wxyz**, Hamilton product, active rotation ``v' = q v q*``;
 - rotation matrices act on column vectors (``v' = R @ v``);
-- the 6D representation (Zhou et al., 2019) is the first two *columns* of the
-  rotation matrix, stored column after column: ``[R[:,0], R[:,1]]``;
+- the 6D representation (Zhou et al., 2019) is the first two *rows* of the
+  rotation matrix, stored row after row: ``[R[0,:], R[1,:]]`` =
+  ``[R00 R01 R02 R10 R11 R12]`` (the official OMG codec's convention);
 - z is up, so "heading" is the rotation about +z.
 
 Every function accepts any leading batch shape, float32/float64, any device,
@@ -204,18 +205,22 @@ def quat_tilt_angle(q: Tensor) -> Tensor:
 
 
 def matrix_to_rot6d(m: Tensor) -> Tensor:
-    """(..., 3, 3) -> (..., 6): first column, then second column."""
-    return torch.cat([m[..., :, 0], m[..., :, 1]], dim=-1)
+    """(..., 3, 3) -> (..., 6): first row, then second row (``m[..., :2, :]`` flattened)."""
+    return m[..., :2, :].reshape(m.shape[:-2] + (6,))  # (..., 2, 3) -> (..., 6)
 
 
 def rot6d_to_matrix(d6: Tensor) -> Tensor:
-    """(..., 6) -> (..., 3, 3) by Gram-Schmidt; any non-degenerate input gives a rotation."""
+    """(..., 6) -> (..., 3, 3) by Gram-Schmidt over the two rows; any non-degenerate input gives a rotation.
+
+    ``b1 = row0/|row0|``, ``b2`` = the part of row1 orthogonal to ``b1``, normalized, ``b3 = b1 × b2``,
+    stacked as the matrix's rows.
+    """
     a1, a2 = d6[..., :3], d6[..., 3:]
     b1 = a1 / a1.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     a2 = a2 - (b1 * a2).sum(dim=-1, keepdim=True) * b1
     b2 = a2 / a2.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     b3 = torch.linalg.cross(b1, b2)
-    return torch.stack([b1, b2, b3], dim=-1)  # columns
+    return torch.stack([b1, b2, b3], dim=-2)  # rows
 
 
 def quat_to_rot6d(q: Tensor) -> Tensor:

@@ -50,6 +50,7 @@ from omg_core.errors import CheckpointError, ConfigError, OMGError
 from omg_core.model.conditioning import Condition
 from omg_core.model.config import MotionDiTConfig
 from omg_core.model.denoiser import OMGDenoiser
+from omg_core.motion.features import FEATURE_CODEC
 from omg_core.motion.normalizer import Normalizer
 from omg_core.runtime.acceleration import (
     DiTCacheState,
@@ -233,6 +234,7 @@ def _metadata(
         "omg.outputs": json.dumps(list(OUTPUT_NAMES)),
         "omg.fps": repr(float(fps)),
         "omg.source": source or "",
+        "omg.feature_codec": FEATURE_CODEC,
     }
     if normalizer is not None:
         metadata["omg.normalizer"] = json.dumps(
@@ -428,6 +430,13 @@ class OnnxDenoiser:
             raise ExportError(
                 f"{self.path}: metadata 'omg.format' is {self.metadata.get('omg.format')!r}, expected "
                 f"{ONNX_FORMAT!r} (not an OMG denoiser export)"
+            )
+        codec = self.metadata.get("omg.feature_codec")
+        if codec != FEATURE_CODEC:
+            raise ExportError(
+                f"{self.path}: omg.feature_codec is {codec!r}, this omg reads {FEATURE_CODEC!r} (the official codec); "
+                "an export without it was made from a model trained on omg's earlier convention (root 6D as "
+                "columns): export a model trained with this omg again"
             )
         try:
             self.config = MotionDiTConfig.model_validate_json(self.metadata["omg.backbone"])
