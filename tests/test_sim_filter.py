@@ -67,7 +67,7 @@ def test_filter_keeps_the_real_clips_and_rejects_the_dropped_one(
 
     store = DatasetStore.open(out, verify="full")
     assert store.clip_ids == KEPT
-    assert store.summary()["windows"] == 2 * (FRAMES - 70 + 1)
+    assert store.summary()["windows"] == 2 * (FRAMES - 60 + 1)  # one window per future start
     source = DatasetStore.open(dataset)
     for clip in KEPT:  # the dataset keeps the references, bit for bit
         np.testing.assert_array_equal(store.clip_array("qpos", clip), source.clip_array("qpos", clip))
