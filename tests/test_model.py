@@ -68,12 +68,17 @@ def _expected_num_parameters(cfg: MotionDiTConfig) -> int:
         return fan_in * fan_out + fan_out
 
     layer_norm = 2 * d
-    qk = 2 * hd if cfg.qk_norm else 0
+    qk = 2 * hd if cfg.qk_norm == "rms" else 0  # the l2 norm has no parameters
     self_attn = linear(d, 3 * d) + linear(d, d) + qk
     cross_attn = linear(d, d) + linear(d, 2 * d) + linear(d, d) + qk
     mlp = linear(d, cfg.mlp_hidden_dim) + linear(cfg.mlp_hidden_dim, d)
     block = 3 * layer_norm + self_attn + cross_attn + mlp
-    stem = linear(f + e, d) + linear(f, d) + linear(d, d) + cfg.history_len * d
+    time_mlp = 2 * linear(e, e) if cfg.timestep_embedding == "sinusoidal_mlp" else 0
+    if cfg.history_encoder == "projector":  # LayerNorm(F)-Linear-SiLU-Linear, then LayerNorm-Linear
+        history = 2 * f + linear(f, d) + linear(d, d) + layer_norm + linear(d, d)
+    else:
+        history = linear(f, d) + linear(d, d) + cfg.history_len * d
+    stem = time_mlp + linear(f + e, d) + history
     head = layer_norm + linear(d, f)
     return stem + cfg.num_layers * block + head
 
@@ -102,7 +107,7 @@ def test_paper_presets_keep_paper_dims() -> None:
 
 def test_preset_overrides_and_errors() -> None:
     cfg = MotionDiTConfig.from_preset("tiny", qk_norm=True, x0_residual="last_history")
-    assert cfg.qk_norm and cfg.x0_residual == "last_history" and cfg.hidden_dim == 64
+    assert cfg.qk_norm == "rms" and cfg.x0_residual == "last_history" and cfg.hidden_dim == 64
     with pytest.raises(ConfigError, match="unknown MotionDiT preset 'M'"):
         MotionDiT.from_preset("M")
     with pytest.raises(ConfigError, match="divisible by num_heads"):

@@ -2,24 +2,32 @@
 
 Data flow for one call (B samples, H future frames, L history frames, D hidden)::
 
-    x_t [B,H,F] ++ sinusoidal(t) [B,H,E]  --input_proj-->  h [B,H,D]
-    history [B,L,F] --2-layer MLP--> + learned positions [L,D] --> history tokens
+    x_t [B,H,F] ++ time_embedding(t) [B,H,E]  --input_proj-->  h [B,H,D]          (embed_input)
+    history [B,L,F] --history encoder--> history tokens [B,L,D]                      (encode_context)
     context = history tokens ++ every ContextTokens (cross-attention keys/values)
-    per block:  FiLM(h)  ->  h += SelfAttn_RoPE(AdaLN(norm(h)))·(1+gate)
-                         ->  h += CrossAttn(norm(h), context)
-                         ->  h += MLP(AdaLN(norm(h)))·(1+gate)
-    x0_hat = output_proj(final_norm(h))            [+ last history frame if x0_residual]
+    per block (block_order "self_cross"; "cross_self" swaps the two attentions):     (run_blocks)
+        [FiLM(h)]  ->  h += SelfAttn_RoPE(AdaLN(norm(h)))·(1+gate)
+                   ->  h += CrossAttn(norm(h), context)
+                   ->  h += MLP([FiLM_tanh] AdaLN(norm(h)))·(1+gate)
+    x0_hat = output_proj(final_norm(h))            [+ last history frame if x0_residual]   (output_head)
+
+The options of :class:`~omg_core.model.config.MotionDiTConfig` select between our
+original backbone and the official OMG release's denoiser (``official-*`` presets);
+there is one forward path for both and for every runtime backend: the eager call
+(:meth:`MotionDiT.denoise`), the accelerated sampler, the compiled block stack and
+the ONNX export all run :meth:`embed_input`, :meth:`run_blocks` and
+:meth:`output_head` on a :class:`StepContext`.
 
 The context side depends only on the history and the conditions, not on x_t or t,
-so it is computed once by :meth:`MotionDiT.encode_context` and reused by every
-denoising step through :meth:`MotionDiT.denoise`.
+so it is computed once by :meth:`MotionDiT.encode_context` (and
+:meth:`MotionDiT.step_context`) and reused by every denoising step.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor, nn
@@ -31,11 +39,12 @@ from omg_core.model.layers import (
     CrossAttention,
     RotaryEmbedding,
     SelfAttention,
+    official_timestep_embedding,
     sinusoidal_timestep_embedding,
     weight_decay_groups,
 )
 
-__all__ = ["ContextCache", "MotionDiT", "MotionDiTBlock"]
+__all__ = ["BlockCache", "BlocksFn", "ContextCache", "MotionDiT", "MotionDiTBlock", "StepContext", "combine_modulations"]
 
 
 def _shape(tensor: Tensor) -> str:
@@ -57,7 +66,7 @@ class ContextCache:
     """Everything the denoising steps need from the history and the context conditions.
 
     tokens: [B,N,D] history tokens first (N starts with L), then each ContextTokens' tokens.
-    mask:   [B,N] bool, True = attended.
+    mask:   [B,N] bool, True = attended (a row without any valid token attends to its first one).
     bias:   [B,1,1,N] float attention bias: 0 for valid tokens, -inf for masked ones,
             plus log(gate) for gated tokens (gate 0 -> -inf: excluded exactly).
     kv:     per layer, the cross-attention (key, value), each [B,heads,N,head_dim].
@@ -79,18 +88,108 @@ class ContextCache:
         return self.tokens.shape[1]
 
 
+@dataclass
+class StepContext:
+    """Everything the denoising steps of one chunk share (built by :meth:`MotionDiT.step_context`).
+
+    keys / values: per layer [B,heads,N,head_dim] cross-attention keys and values.
+    bias:          [B,1,1,N] additive cross-attention bias (-inf on masked tokens).
+    film:          [B,layers,H,2D] summed FiLM params of the frame modalities, or None.
+    adaln:         [B,layers,H,6D] summed AdaLN params, or None.
+    rope_cos/sin:  [H,head_dim] rotary tables of the H future frames.
+    last_history_frame: [B,1,F] the anchor frame (used by ``x0_residual="last_history"``).
+    frame_valid:   [B,H] bool, False on padded frames (they are neither attended nor kept), or None.
+    """
+
+    keys: tuple[Tensor, ...]
+    values: tuple[Tensor, ...]
+    bias: Tensor
+    film: Tensor | None
+    adaln: Tensor | None
+    rope_cos: Tensor
+    rope_sin: Tensor
+    last_history_frame: Tensor
+    frame_valid: Tensor | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.bias.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.rope_cos.shape[0])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.keys[0].dtype
+
+    def to(self, dtype: torch.dtype) -> StepContext:
+        """A copy with every floating tensor cast to ``dtype`` (no copy when it already has it)."""
+
+        def cast(tensor: Tensor | None) -> Tensor | None:
+            return None if tensor is None else tensor.to(dtype)
+
+        return StepContext(
+            keys=tuple(key.to(dtype) for key in self.keys),
+            values=tuple(value.to(dtype) for value in self.values),
+            bias=self.bias.to(dtype),
+            film=cast(self.film),
+            adaln=cast(self.adaln),
+            rope_cos=self.rope_cos.to(dtype),
+            rope_sin=self.rope_sin.to(dtype),
+            last_history_frame=self.last_history_frame.to(dtype),
+            frame_valid=self.frame_valid,
+        )
+
+    def frame_tensors(self, dtype: torch.dtype) -> tuple[Tensor | None, Tensor | None]:
+        """(self-attention bias [B,1,1,H]: -inf on padded key frames, keep [B,H,1]: 0 on padded frames) or Nones."""
+        if self.frame_valid is None:
+            return None, None
+        valid = self.frame_valid
+        self_bias = torch.zeros(valid.shape, dtype=dtype, device=valid.device).masked_fill(~valid, float("-inf"))
+        return self_bias[:, None, None, :], valid[..., None].to(dtype)  # [B,H] -> [B,1,1,H], [B,H,1]
+
+
+def combine_modulations(
+    modulations: Sequence[FrameModulation], batch: int, frames: int, num_layers: int, hidden_dim: int
+) -> tuple[Tensor | None, Tensor | None]:
+    """Masked sum per kind: film [B,layers,H,2D] and adaln [B,layers,H,6D] (None where no modality has that kind).
+
+    Masked frames become exact zeros (``where``, not a multiply: even inf/NaN params vanish), and the
+    params of several modalities add up.
+    """
+    summed: dict[str, Tensor] = {}
+    for index, modulation in enumerate(modulations):
+        if not isinstance(modulation, FrameModulation):
+            raise ModelInputError(f"modulations[{index}]: expected FrameModulation, got {type(modulation).__name__}")
+        expected = (batch, num_layers, frames, modulation.num_chunks * hidden_dim)
+        if tuple(modulation.params.shape) != expected:
+            raise ModelInputError(
+                f"modulations[{index}].params ({modulation.kind}): expected "
+                f"[{','.join(map(str, expected))}] = [B,layers,H,{modulation.num_chunks}*D], "
+                f"got {_shape(modulation.params)}"
+            )
+        frame_mask = modulation.mask.to(modulation.params.device)[:, None, :, None]  # [B,H] -> [B,1,H,1]
+        params = torch.where(frame_mask, modulation.params, 0.0)
+        previous = summed.get(modulation.kind)
+        summed[modulation.kind] = params if previous is None else previous + params
+    return summed.get("film"), summed.get("adaln")
+
+
 class MotionDiTBlock(nn.Module):
-    """Pre-norm block: RoPE self-attention -> cross-attention -> GELU MLP, each residual."""
+    """Pre-norm block: RoPE self-attention and cross-attention (in ``block_order``), then a GELU MLP, each residual."""
 
     def __init__(self, config: MotionDiTConfig) -> None:
         super().__init__()
         dim = config.hidden_dim
+        self.cross_first = config.block_order == "cross_self"
+        self.film_before_mlp = config.film_injection == "pre_mlp_tanh"
         self.norm_self = nn.LayerNorm(dim)
         self.self_attn = SelfAttention(dim, config.num_heads, qk_norm=config.qk_norm, dropout=config.dropout)
         self.norm_cross = nn.LayerNorm(dim)
         self.cross_attn = CrossAttention(dim, config.num_heads, qk_norm=config.qk_norm, dropout=config.dropout)
         self.norm_mlp = nn.LayerNorm(dim)
-        self.mlp = MLP(dim, config.mlp_hidden_dim)
+        self.mlp = MLP(dim, config.mlp_hidden_dim, dropout=config.dropout)
         self.residual_dropout = nn.Dropout(config.dropout)
 
     def forward(
@@ -103,30 +202,62 @@ class MotionDiTBlock(nn.Module):
         bias: Tensor,
         film: Tensor | None = None,
         adaln: Tensor | None = None,
+        self_bias: Tensor | None = None,
+        frame_keep: Tensor | None = None,
     ) -> Tensor:
-        """h [B,H,D]; film [B,H,2D] (scale, shift) and adaln [B,H,6D], already masked and summed."""
-        if film is not None:
+        """h [B,H,D]; film [B,H,2D] (scale, shift) and adaln [B,H,6D], already masked and summed.
+
+        self_bias [B,1,1,H] masks padded key frames of the self-attention; frame_keep [B,H,1] zeroes
+        padded frames at the block's end (both None without padding).
+        """
+        if film is not None and not self.film_before_mlp:
             film_scale, film_shift = film.chunk(2, dim=-1)
             h = h * (1 + film_scale) + film_shift
-
-        x = self.norm_self(h)
         if adaln is not None:
             shift_attn, scale_attn, gate_attn, shift_mlp, scale_mlp, gate_mlp = adaln.chunk(6, dim=-1)
+
+        if self.cross_first:
+            h = h + self.residual_dropout(self.cross_attn(self.norm_cross(h), key, value, bias))
+        x = self.norm_self(h)
+        if adaln is not None:
             x = x * (1 + scale_attn) + shift_attn
-        attn_out = self.self_attn(x, rope_cos, rope_sin)
+        attn_out = self.self_attn(x, rope_cos, rope_sin, self_bias)
         if adaln is not None:
             attn_out = attn_out * (1 + gate_attn)
         h = h + self.residual_dropout(attn_out)
-
-        h = h + self.residual_dropout(self.cross_attn(self.norm_cross(h), key, value, bias))
+        if not self.cross_first:
+            h = h + self.residual_dropout(self.cross_attn(self.norm_cross(h), key, value, bias))
 
         x = self.norm_mlp(h)
         if adaln is not None:
             x = x * (1 + scale_mlp) + shift_mlp
+        if film is not None and self.film_before_mlp:
+            film_scale, film_shift = film.chunk(2, dim=-1)
+            x = x * (1 + torch.tanh(film_scale)) + film_shift
         mlp_out = self.mlp(x)
         if adaln is not None:
             mlp_out = mlp_out * (1 + gate_mlp)
-        return h + self.residual_dropout(mlp_out)
+        h = h + self.residual_dropout(mlp_out)
+        if frame_keep is not None:
+            h = h * frame_keep
+        return h
+
+
+# blocks(h, rope_cos, rope_sin, keys, values, bias, film, adaln, self_bias, frame_keep) -> h after every block
+BlocksFn = Callable[..., Tensor]
+
+
+class BlockCache(Protocol):
+    """What :meth:`MotionDiT.denoise_step` asks a step cache (e.g. the runtime's DiT timestep cache)."""
+
+    def should_compute(self, signal: Tensor) -> bool:
+        """Run the block stack at this step, given its input ``signal`` [B,H,D]?"""
+
+    def reuse(self, block_input: Tensor) -> Tensor:
+        """The block stack's output at a skipped step."""
+
+    def store(self, block_input: Tensor, block_output: Tensor) -> None:
+        """Remember a computed step."""
 
 
 class MotionDiT(nn.Module):
@@ -142,11 +273,28 @@ class MotionDiT(nn.Module):
         if not isinstance(config, MotionDiTConfig):
             raise TypeError(f"MotionDiT expects a MotionDiTConfig, got {type(config).__name__}")
         self.config = config
-        dim, features = config.hidden_dim, config.feature_dim
-        self.input_proj = nn.Linear(features + config.timestep_embed_dim, dim)
-        self.history_mlp = MLP(features, dim, dim)
-        # Cross-attention is permutation-invariant over tokens, so history order comes from here.
-        self.history_pos = nn.Parameter(torch.zeros(config.history_len, dim))
+        dim, features, time_dim = config.hidden_dim, config.feature_dim, config.timestep_embed_dim
+        self.time_mlp = (
+            nn.Sequential(nn.Linear(time_dim, time_dim), nn.SiLU(), nn.Linear(time_dim, time_dim))
+            if config.timestep_embedding == "sinusoidal_mlp"
+            else None
+        )
+        self.input_proj = nn.Linear(features + time_dim, dim)
+        self.history_pos: nn.Parameter | None
+        if config.history_encoder == "projector":
+            self.history_mlp: nn.Module = nn.Sequential(
+                nn.LayerNorm(features),
+                nn.Linear(features, dim),
+                nn.SiLU(),
+                nn.Linear(dim, dim),
+                nn.LayerNorm(dim),
+                nn.Linear(dim, dim),
+            )
+            self.history_pos = None
+        else:
+            self.history_mlp = MLP(features, dim, dim)
+            # Cross-attention is permutation-invariant over tokens, so history order comes from here.
+            self.history_pos = nn.Parameter(torch.zeros(config.history_len, dim))
         self.rope = RotaryEmbedding(config.head_dim, base=config.rope_base)
         self.blocks = nn.ModuleList(MotionDiTBlock(config) for _ in range(config.num_layers))
         self.final_norm = nn.LayerNorm(dim)
@@ -157,7 +305,7 @@ class MotionDiT(nn.Module):
 
     @classmethod
     def from_preset(cls, name: str, **overrides: Any) -> MotionDiT:
-        """A freshly initialized model of preset ``name`` (tiny, S, B, L, XL) with config overrides."""
+        """A freshly initialized model of preset ``name`` (tiny, S, B, L, XL, official-*) with config overrides."""
         return cls(MotionDiTConfig.from_preset(name, **overrides))
 
     def reset_parameters(self) -> None:
@@ -184,7 +332,8 @@ class MotionDiT(nn.Module):
                 for norm in (attention.q_norm, attention.k_norm):
                     if norm is not None:
                         nn.init.ones_(norm.weight)
-        nn.init.trunc_normal_(self.history_pos, std=0.02, a=-0.04, b=0.04)
+        if self.history_pos is not None:
+            nn.init.trunc_normal_(self.history_pos, std=0.02, a=-0.04, b=0.04)
         nn.init.trunc_normal_(self.output_proj.weight, std=0.02, a=-0.04, b=0.04)
         nn.init.zeros_(self.output_proj.bias)
 
@@ -210,27 +359,45 @@ class MotionDiT(nn.Module):
         """AdamW groups over trainable parameters: decay on Linear weights, none on norms/biases/positions."""
         return weight_decay_groups([self], weight_decay)
 
-    # ------------------------------------------------------------------ forward
+    # ------------------------------------------------------------------ context (once per chunk)
 
-    def encode_context(self, history: Tensor, context: Sequence[ContextTokens] = ()) -> ContextCache:
+    def encode_context(
+        self, history: Tensor | None, context: Sequence[ContextTokens] = (), *, batch_size: int | None = None
+    ) -> ContextCache:
         """History [B,L,F] (normalized features) and context conditions -> :class:`ContextCache`.
 
-        The history is always valid (it is the anchor every window is canonicalized to), so
-        each query row has at least L attended tokens and the softmax is always defined.
+        The history is normally always there (it is the anchor every window is canonicalized to), so
+        each query row has at least L attended tokens. Without history (``None``, as the official
+        denoiser allows) a row whose tokens are all masked attends to its first token, and no token at
+        all becomes one zero token (``batch_size`` then gives B): the softmax is always defined.
         """
         cfg = self.config
-        if history.dim() != 3 or tuple(history.shape[1:]) != (cfg.history_len, cfg.feature_dim):
-            raise ModelInputError(
-                f"history: expected [B,{cfg.history_len},{cfg.feature_dim}] (normalized feature frames), "
-                f"got {_shape(history)}"
-            )
-        batch = history.shape[0]
-        history_tokens = self.history_mlp(history) + self.history_pos.to(history.dtype)  # [B,L,D]
-        dtype, device = history_tokens.dtype, history_tokens.device
-
-        token_parts = [history_tokens]
-        mask_parts = [torch.ones(batch, cfg.history_len, dtype=torch.bool, device=device)]
-        bias_parts = [torch.zeros(batch, cfg.history_len, dtype=dtype, device=device)]
+        token_parts: list[Tensor] = []
+        mask_parts: list[Tensor] = []
+        bias_parts: list[Tensor] = []
+        if history is not None:
+            if history.dim() != 3 or tuple(history.shape[1:]) != (cfg.history_len, cfg.feature_dim):
+                raise ModelInputError(
+                    f"history: expected [B,{cfg.history_len},{cfg.feature_dim}] (normalized feature frames), "
+                    f"got {_shape(history)}"
+                )
+            history_tokens = self.history_mlp(history)  # [B,L,D]
+            if self.history_pos is not None:
+                history_tokens = history_tokens + self.history_pos.to(history.dtype)
+            token_parts.append(history_tokens)
+            mask_parts.append(torch.ones(history.shape[0], cfg.history_len, dtype=torch.bool, device=history.device))
+            bias_parts.append(torch.zeros(history.shape[0], cfg.history_len, dtype=history_tokens.dtype, device=history.device))
+        param = self.output_proj.weight
+        if history is not None:
+            batch = history.shape[0]
+        elif context:
+            batch = context[0].tokens.shape[0]
+        elif batch_size is not None:
+            batch = int(batch_size)
+        else:
+            raise ModelInputError("encode_context: without history or context tokens, give batch_size")
+        dtype = token_parts[0].dtype if token_parts else param.dtype
+        device = token_parts[0].device if token_parts else param.device
         for index, item in enumerate(context):
             if not isinstance(item, ContextTokens):
                 raise ModelInputError(f"context[{index}]: expected ContextTokens, got {type(item).__name__}")
@@ -249,18 +416,172 @@ class MotionDiT(nn.Module):
             mask = item.mask.to(device)
             token_parts.append(item.tokens.to(dtype=dtype, device=device))
             mask_parts.append(mask)
-            bias_parts.append(torch.where(mask, token_bias, float("-inf")))  # [B,N_i]
-
-        tokens = torch.cat(token_parts, dim=1)  # [B,N,D]
-        bias = torch.cat(bias_parts, dim=1)[:, None, None, :]  # [B,N] -> [B,1,1,N] (broadcast heads, queries)
+            bias_parts.append(torch.where(mask, token_bias, float("-inf")).to(dtype))  # [B,N_i]
+        if history is None and not context:
+            tokens = torch.zeros(batch, 1, cfg.hidden_dim, dtype=dtype, device=device)
+            mask = torch.ones(batch, 1, dtype=torch.bool, device=device)
+            bias = torch.zeros(batch, 1, dtype=dtype, device=device)
+        else:
+            tokens = torch.cat(token_parts, dim=1)  # [B,N,D]
+            mask = torch.cat(mask_parts, dim=1)  # [B,N]
+            bias = torch.cat(bias_parts, dim=1)  # [B,N]
+            if history is None:
+                # A row with no valid token attends to its first token (the official rule).
+                lonely = ~mask.any(dim=1)  # [B]
+                first = torch.zeros_like(mask)
+                first[:, 0] = True
+                force = lonely[:, None] & first
+                mask = mask | force
+                bias = torch.where(force, torch.zeros((), dtype=dtype, device=device), bias)
         kv = tuple(block.cross_attn.project_kv(tokens) for block in self.blocks)
-        return ContextCache(
-            tokens=tokens,
-            mask=torch.cat(mask_parts, dim=1),
-            bias=bias,
-            kv=kv,
-            last_history_frame=history[:, -1:, :],
+        if history is not None:
+            last = history[:, -1:, :]
+        else:
+            last = torch.zeros(batch, 1, cfg.feature_dim, dtype=dtype, device=device)
+        return ContextCache(tokens=tokens, mask=mask, bias=bias[:, None, None, :], kv=kv, last_history_frame=last)
+
+    def step_context(
+        self,
+        cache: ContextCache,
+        modulations: Sequence[FrameModulation] = (),
+        *,
+        frames: int | None = None,
+        frame_valid: Tensor | None = None,
+    ) -> StepContext:
+        """The per-chunk :class:`StepContext` of ``frames`` future frames (default: the horizon).
+
+        frame_valid: [B,frames] bool, False on padded frames (None: every frame is valid).
+        """
+        cfg = self.config
+        frames = cfg.horizon if frames is None else int(frames)
+        batch = cache.batch_size
+        dtype = cache.tokens.dtype
+        film, adaln = combine_modulations(modulations, batch, frames, cfg.num_layers, cfg.hidden_dim)
+        if film is not None:
+            film = film.to(dtype)
+        if adaln is not None:
+            adaln = adaln.to(dtype)
+        if frame_valid is not None:
+            if frame_valid.dtype != torch.bool or tuple(frame_valid.shape) != (batch, frames):
+                raise ModelInputError(
+                    f"frame_valid: expected a bool mask [{batch},{frames}] = [B,H], got {frame_valid.dtype} "
+                    f"{_shape(frame_valid)}"
+                )
+            frame_valid = frame_valid.to(cache.tokens.device)
+        rope_cos, rope_sin = self.rope.cos_sin(frames, device=cache.tokens.device, dtype=dtype)  # [H,hd] each
+        return StepContext(
+            keys=tuple(key for key, _ in cache.kv),
+            values=tuple(value for _, value in cache.kv),
+            bias=cache.bias,
+            film=film,
+            adaln=adaln,
+            rope_cos=rope_cos,
+            rope_sin=rope_sin,
+            last_history_frame=cache.last_history_frame,
+            frame_valid=frame_valid,
         )
+
+    # ------------------------------------------------------------------ the stages of one step
+
+    def embed_input(self, x_t: Tensor, t: Tensor) -> Tensor:
+        """The blocks' input h [B,H,D] = input_proj([x_t, time_embedding(t)]) for t [B], [B,H] or a scalar."""
+        cfg = self.config
+        batch, frames, _ = x_t.shape
+        if t.dim() == 0:
+            t = t.expand(batch)  # [] -> [B]
+        if t.dim() == 1:
+            t = t[:, None].expand(batch, frames)  # [B] -> [B,H]
+        # Embed t in at least fp32: in bf16, steps 512..999 would collapse onto multiples of 4.
+        t_dtype = torch.float64 if x_t.dtype == torch.float64 else torch.float32
+        if self.time_mlp is None:
+            t_embed = sinusoidal_timestep_embedding(t.to(x_t.device, t_dtype), cfg.timestep_embed_dim)  # [B,H,E]
+        else:
+            t_embed = official_timestep_embedding(t.to(x_t.device, t_dtype), cfg.timestep_embed_dim)  # [B,H,E]
+            t_embed = self.time_mlp(t_embed.to(self.time_mlp[0].weight.dtype))
+        return self.input_proj(torch.cat((x_t, t_embed.to(x_t.dtype)), dim=-1))  # [B,H,F+E] -> [B,H,D]
+
+    def run_blocks(
+        self,
+        h: Tensor,
+        rope_cos: Tensor,
+        rope_sin: Tensor,
+        keys: Sequence[Tensor],
+        values: Sequence[Tensor],
+        bias: Tensor,
+        film: Tensor | None = None,
+        adaln: Tensor | None = None,
+        self_bias: Tensor | None = None,
+        frame_keep: Tensor | None = None,
+    ) -> Tensor:
+        """The block stack on h [B,H,D] (what the DiT cache skips, ``compile`` compiles and ONNX exports)."""
+        for layer, block in enumerate(self.blocks):
+            h = block(
+                h,
+                rope_cos,
+                rope_sin,
+                keys[layer],
+                values[layer],
+                bias,
+                None if film is None else film[:, layer],
+                None if adaln is None else adaln[:, layer],
+                self_bias,
+                frame_keep,
+            )
+        return h
+
+    def output_head(self, h: Tensor, last_history_frame: Tensor, frame_keep: Tensor | None = None) -> Tensor:
+        """x0_hat [B,H,F] from the blocks' output h [B,H,D] (padded frames give the projection's bias)."""
+        h = self.final_norm(h)
+        if frame_keep is not None:
+            h = h * frame_keep
+        x0_hat = self.output_proj(h)  # [B,H,F]
+        if self.config.x0_residual == "last_history":
+            x0_hat = x0_hat + last_history_frame.to(x0_hat.dtype)  # [B,1,F] broadcast over H
+        return x0_hat
+
+    def cache_signal(self, h: Tensor, film: Tensor | None) -> Tensor:
+        """The DiT cache's signal: the blocks' input after the first block's input FiLM (what its attention sees)."""
+        if film is None or self.config.film_injection != "block_input":
+            return h
+        scale, shift = film[:, 0].chunk(2, dim=-1)  # [B,layers,H,2D] -> 2 x [B,H,D]
+        return h * (1 + scale) + shift
+
+    def denoise_step(
+        self,
+        x_t: Tensor,
+        t: Tensor,
+        context: StepContext,
+        *,
+        blocks: BlocksFn | None = None,
+        block_cache: BlockCache | None = None,
+    ) -> Tensor:
+        """One denoiser evaluation on a :class:`StepContext`: x_t [B,H,F], t [B] or [B,H] -> x0_hat [B,H,F].
+
+        ``blocks`` replaces :meth:`run_blocks` (same signature), e.g. by a compiled one. ``block_cache``
+        may skip the block stack at this step (see :class:`BlockCache`; the runtime's DiT cache).
+        """
+        self_bias, frame_keep = context.frame_tensors(x_t.dtype)
+        h = self.embed_input(x_t, t)
+        if block_cache is not None and not block_cache.should_compute(self.cache_signal(h, context.film)):
+            return self.output_head(block_cache.reuse(h), context.last_history_frame, frame_keep)
+        run = self.run_blocks if blocks is None else blocks
+        h_out = run(
+            h,
+            context.rope_cos,
+            context.rope_sin,
+            context.keys,
+            context.values,
+            context.bias,
+            context.film,
+            context.adaln,
+            self_bias,
+            frame_keep,
+        )
+        if block_cache is not None:
+            block_cache.store(h, h_out)
+        return self.output_head(h_out, context.last_history_frame, frame_keep)
+
+    # ------------------------------------------------------------------ forward
 
     def denoise(
         self,
@@ -268,8 +589,13 @@ class MotionDiT(nn.Module):
         t: Tensor,
         cache: ContextCache,
         modulations: Sequence[FrameModulation] = (),
+        *,
+        frame_valid: Tensor | None = None,
     ) -> Tensor:
-        """One denoiser evaluation: x_t [B,H,F], t [B] (or a scalar) -> x0_hat [B,H,F]."""
+        """One denoiser evaluation: x_t [B,H,F], t [B], [B,H] or a scalar -> x0_hat [B,H,F].
+
+        frame_valid: [B,H] bool, False on padded frames (None: all valid).
+        """
         cfg = self.config
         if x_t.dim() != 3 or x_t.shape[2] != cfg.feature_dim or x_t.shape[1] < 1:
             raise ModelInputError(f"x_t: expected [B,H,{cfg.feature_dim}], got {_shape(x_t)}")
@@ -285,66 +611,20 @@ class MotionDiT(nn.Module):
             )
         if t.dim() == 0:
             t = t.expand(batch)  # [] -> [B]
-        if t.dim() != 1 or t.shape[0] != batch:
-            raise ModelInputError(f"t: expected [B] = [{batch}] or a scalar, got {_shape(t)}")
-
-        # Embed t in at least fp32: in bf16, steps 512..999 would collapse onto multiples of 4.
-        t_dtype = torch.float64 if x_t.dtype == torch.float64 else torch.float32
-        t_embed = sinusoidal_timestep_embedding(t.to(x_t.device, t_dtype), cfg.timestep_embed_dim).to(x_t.dtype)  # [B,E]
-        t_embed = t_embed[:, None, :].expand(batch, frames, cfg.timestep_embed_dim)  # [B,E] -> [B,H,E]
-        h = self.input_proj(torch.cat((x_t, t_embed), dim=-1))  # [B,H,F+E] -> [B,H,D]
-
-        film, adaln = self._combine_modulations(modulations, batch, frames, h.dtype)
-        rope_cos, rope_sin = self.rope.cos_sin(frames, device=h.device, dtype=h.dtype)  # [H,hd] each
-        for layer, block in enumerate(self.blocks):
-            key, value = cache.kv[layer]
-            h = block(
-                h,
-                rope_cos,
-                rope_sin,
-                key,
-                value,
-                cache.bias,
-                film=None if film is None else film[:, layer],
-                adaln=None if adaln is None else adaln[:, layer],
-            )
-        x0_hat = self.output_proj(self.final_norm(h))  # [B,H,F]
-        if cfg.x0_residual == "last_history":
-            x0_hat = x0_hat + cache.last_history_frame.to(x0_hat.dtype)  # [B,1,F] broadcast over H
-        return x0_hat
+        if not (t.dim() == 1 and t.shape[0] == batch) and not (t.dim() == 2 and tuple(t.shape) == (batch, frames)):
+            raise ModelInputError(f"t: expected [B] = [{batch}], [B,H] = [{batch},{frames}] or a scalar, got {_shape(t)}")
+        context = self.step_context(cache, modulations, frames=frames, frame_valid=frame_valid)
+        return self.denoise_step(x_t, t, context)
 
     def forward(
         self,
         x_t: Tensor,
         t: Tensor,
-        history: Tensor,
+        history: Tensor | None,
         context: Sequence[ContextTokens] = (),
         modulations: Sequence[FrameModulation] = (),
+        *,
+        frame_valid: Tensor | None = None,
     ) -> Tensor:
         """x0_hat [B,H,F] = denoise(x_t, t, encode_context(history, context), modulations)."""
-        return self.denoise(x_t, t, self.encode_context(history, context), modulations)
-
-    def _combine_modulations(
-        self, modulations: Sequence[FrameModulation], batch: int, frames: int, dtype: torch.dtype
-    ) -> tuple[Tensor | None, Tensor | None]:
-        """Sum the masked params per kind: film [B,layers,H,2D] and adaln [B,layers,H,6D] (or None)."""
-        cfg = self.config
-        summed: dict[str, Tensor] = {}
-        for index, modulation in enumerate(modulations):
-            if not isinstance(modulation, FrameModulation):
-                raise ModelInputError(
-                    f"modulations[{index}]: expected FrameModulation, got {type(modulation).__name__}"
-                )
-            expected = (batch, cfg.num_layers, frames, modulation.num_chunks * cfg.hidden_dim)
-            if tuple(modulation.params.shape) != expected:
-                raise ModelInputError(
-                    f"modulations[{index}].params ({modulation.kind}): expected "
-                    f"[{','.join(map(str, expected))}] = [B,layers,H,{modulation.num_chunks}*D], "
-                    f"got {_shape(modulation.params)}"
-                )
-            frame_mask = modulation.mask.to(modulation.params.device)[:, None, :, None]  # [B,H] -> [B,1,H,1]
-            # where(), not multiply: masked frames become exact zeros even if their params are inf/NaN.
-            params = torch.where(frame_mask, modulation.params.to(dtype), 0.0)
-            previous = summed.get(modulation.kind)
-            summed[modulation.kind] = params if previous is None else previous + params
-        return summed.get("film"), summed.get("adaln")
+        return self.denoise(x_t, t, self.encode_context(history, context), modulations, frame_valid=frame_valid)

@@ -6,7 +6,9 @@ Tensors are batch first. Attention tensors are ``[B, heads, T, head_dim]``.
 from __future__ import annotations
 
 import math
+import typing
 from collections.abc import Iterable
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -14,14 +16,22 @@ from torch import Tensor, nn
 
 __all__ = [
     "MLP",
+    "QK_NORMS",
     "CrossAttention",
+    "QKNorm",
     "RMSNorm",
     "RotaryEmbedding",
     "SelfAttention",
     "apply_rotary",
+    "official_timestep_embedding",
     "sinusoidal_timestep_embedding",
     "weight_decay_groups",
 ]
+
+QKNorm = Literal["none", "rms", "l2"]
+"""Per-head normalization of queries and keys: none; RMSNorm with a learned weight (before RoPE); or the
+official OMG release's parameter-free unit-length ``q/|q|·sqrt(head_dim)`` (after RoPE, computed in fp32)."""
+QK_NORMS: tuple[str, ...] = typing.get_args(QKNorm)
 
 
 class RMSNorm(nn.Module):
@@ -84,7 +94,7 @@ class RotaryEmbedding(nn.Module):
 
 
 def sinusoidal_timestep_embedding(t: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
-    """Sinusoidal embedding [B, dim] = [cos(t·f_i), sin(t·f_i)] of diffusion timesteps t [B].
+    """Sinusoidal embedding [..., dim] = [cos(t·f_i), sin(t·f_i)] of diffusion timesteps t [...] ([B] or [B,H]).
 
     Frequencies f_i are geometric from 1 to 1/max_period, as in DDPM / DiT; t is used
     on its native scale (integer steps 0..999), so neighbouring steps stay distinguishable.
@@ -93,43 +103,82 @@ def sinusoidal_timestep_embedding(t: Tensor, dim: int, max_period: float = 10000
     dtype = t.dtype if t.is_floating_point() else torch.float32
     exponent = torch.arange(half, device=t.device, dtype=dtype) / half
     freqs = torch.exp(-math.log(max_period) * exponent)  # [dim/2]
-    args = t.to(dtype)[:, None] * freqs[None, :]  # [B, dim/2]
+    args = t.to(dtype)[..., None] * freqs  # [..., dim/2]
     return torch.cat((args.cos(), args.sin()), dim=-1)
 
 
-class MLP(nn.Module):
-    """Linear -> GELU -> Linear."""
+def official_timestep_embedding(t: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
+    """The official OMG release's sinusoid [..., dim] = [sin(t·f_i), cos(t·f_i)], ``f_i = max_period^(-i/(dim/2 − 1))``.
 
-    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int | None = None) -> None:
+    Its frequencies run from 1 down to exactly 1/max_period (the last of the dim/2), in float32 as there.
+    """
+    half = dim // 2
+    dtype = torch.float64 if t.dtype == torch.float64 else torch.float32
+    freqs = torch.exp(
+        torch.arange(half, device=t.device, dtype=dtype) * (-math.log(max_period) / max(half - 1, 1))
+    )  # [dim/2]
+    args = t.to(dtype)[..., None] * freqs  # [..., dim/2]
+    return torch.cat((args.sin(), args.cos()), dim=-1)
+
+
+class MLP(nn.Module):
+    """Linear -> GELU -> (dropout) -> Linear."""
+
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int | None = None, *, dropout: float = 0.0) -> None:
         super().__init__()
         self.fc1 = nn.Linear(in_dim, hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, out_dim if out_dim is not None else in_dim)
+        self.dropout = nn.Dropout(dropout) if dropout > 0 else None
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.fc2(F.gelu(self.fc1(x)))
+        hidden = F.gelu(self.fc1(x))
+        if self.dropout is not None:
+            hidden = self.dropout(hidden)
+        return self.fc2(hidden)
+
+
+def _check_qk_norm(qk_norm: str) -> None:
+    if qk_norm not in QK_NORMS:
+        raise ValueError(f"qk_norm must be one of {list(QK_NORMS)}, got {qk_norm!r}")
+
+
+def _unit_length(x: Tensor) -> Tensor:
+    """``x / |x| · sqrt(head_dim)`` per head, normalized in fp32 (the ``l2`` QK norm)."""
+    return F.normalize(x.float(), dim=-1).to(x.dtype) * math.sqrt(x.shape[-1])
 
 
 class SelfAttention(nn.Module):
-    """Bidirectional multi-head self-attention with RoPE and optional QK-norm."""
+    """Bidirectional multi-head self-attention with RoPE and optional QK-norm (see :data:`QKNorm`)."""
 
-    def __init__(self, dim: int, num_heads: int, *, qk_norm: bool = False, dropout: float = 0.0) -> None:
+    def __init__(self, dim: int, num_heads: int, *, qk_norm: QKNorm = "none", dropout: float = 0.0) -> None:
         super().__init__()
+        _check_qk_norm(qk_norm)
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
         self.dropout = dropout
+        self.qk_norm = qk_norm
         self.qkv = nn.Linear(dim, 3 * dim)
         self.out_proj = nn.Linear(dim, dim)
-        self.q_norm = RMSNorm(self.head_dim) if qk_norm else None
-        self.k_norm = RMSNorm(self.head_dim) if qk_norm else None
+        self.q_norm = RMSNorm(self.head_dim) if qk_norm == "rms" else None
+        self.k_norm = RMSNorm(self.head_dim) if qk_norm == "rms" else None
 
-    def forward(self, x: Tensor, rope_cos: Tensor, rope_sin: Tensor) -> Tensor:
+    def forward(self, x: Tensor, rope_cos: Tensor, rope_sin: Tensor, bias: Tensor | None = None) -> Tensor:
+        """x [B,T,D]; ``bias`` [B,1,1,T] is added to the logits (-inf on padded key frames), or None."""
         batch, frames, dim = x.shape
         qkv = self.qkv(x).view(batch, frames, 3, self.num_heads, self.head_dim)  # [B,T,3D] -> [B,T,3,h,hd]
         q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # 3 x [B,h,T,hd]
         if self.q_norm is not None and self.k_norm is not None:
             q, k = self.q_norm(q), self.k_norm(k)
         q, k = apply_rotary(q, rope_cos, rope_sin), apply_rotary(k, rope_cos, rope_sin)
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        if self.qk_norm == "l2":
+            q, k = _unit_length(q), _unit_length(k)
+        out = F.scaled_dot_product_attention(
+            q,
+            k,
+            v,
+            attn_mask=None if bias is None else bias.to(q.dtype),
+            dropout_p=self.dropout if self.training else 0.0,
+        )
         out = out.transpose(1, 2).reshape(batch, frames, dim)  # [B,h,T,hd] -> [B,T,D]
         return self.out_proj(out)
 
@@ -141,16 +190,18 @@ class CrossAttention(nn.Module):
     and its result can be computed once per sample and reused for every denoising step.
     """
 
-    def __init__(self, dim: int, num_heads: int, *, qk_norm: bool = False, dropout: float = 0.0) -> None:
+    def __init__(self, dim: int, num_heads: int, *, qk_norm: QKNorm = "none", dropout: float = 0.0) -> None:
         super().__init__()
+        _check_qk_norm(qk_norm)
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
         self.dropout = dropout
+        self.qk_norm = qk_norm
         self.q_proj = nn.Linear(dim, dim)
         self.kv_proj = nn.Linear(dim, 2 * dim)
         self.out_proj = nn.Linear(dim, dim)
-        self.q_norm = RMSNorm(self.head_dim) if qk_norm else None
-        self.k_norm = RMSNorm(self.head_dim) if qk_norm else None
+        self.q_norm = RMSNorm(self.head_dim) if qk_norm == "rms" else None
+        self.k_norm = RMSNorm(self.head_dim) if qk_norm == "rms" else None
 
     def project_kv(self, context: Tensor) -> tuple[Tensor, Tensor]:
         """Keys and values [B,h,N,hd] of context tokens [B,N,D] (QK-norm already applied to keys)."""
@@ -159,6 +210,8 @@ class CrossAttention(nn.Module):
         k, v = kv.permute(2, 0, 3, 1, 4).unbind(0)  # 2 x [B,h,N,hd]
         if self.k_norm is not None:
             k = self.k_norm(k)
+        elif self.qk_norm == "l2":
+            k = _unit_length(k)
         return k, v
 
     def forward(self, x: Tensor, key: Tensor, value: Tensor, bias: Tensor) -> Tensor:
@@ -167,6 +220,8 @@ class CrossAttention(nn.Module):
         q = self.q_proj(x).view(batch, frames, self.num_heads, self.head_dim).transpose(1, 2)  # [B,T,D] -> [B,h,T,hd]
         if self.q_norm is not None:
             q = self.q_norm(q)
+        elif self.qk_norm == "l2":
+            q = _unit_length(q)
         out = F.scaled_dot_product_attention(
             q, key, value, attn_mask=bias.to(q.dtype), dropout_p=self.dropout if self.training else 0.0
         )

@@ -63,8 +63,7 @@ from omg_core.model.conditioning import (
     drop,
 )
 from omg_core.model.denoiser import OMGDenoiser
-from omg_core.model.dit import MotionDiT
-from omg_core.model.layers import sinusoidal_timestep_embedding
+from omg_core.model.dit import BlocksFn, MotionDiT, StepContext, combine_modulations
 
 if TYPE_CHECKING:
     from omg_core.runtime.export import OnnxDenoiser
@@ -77,13 +76,9 @@ __all__ = [
     "PreparedContext",
     "SampleResult",
     "SamplingStats",
-    "cache_signal",
     "combine_modulations",
     "denoise_prepared",
-    "embed_input",
     "expand_branches",
-    "output_head",
-    "run_blocks",
 ]
 
 Precision = Literal["fp32", "bf16"]
@@ -157,81 +152,8 @@ class AccelerationConfig(BaseModel):
 # --------------------------------------------------------------------------- prepared context
 
 
-@dataclass
-class PreparedContext:
-    """Everything the denoising steps of one chunk share; built once by :meth:`GuidedSampler.prepare`.
-
-    keys / values: per layer [B,heads,N,head_dim] cross-attention keys and values.
-    bias:          [B,1,1,N] additive cross-attention bias (-inf on masked tokens).
-    film:          [B,layers,H,2D] summed FiLM params of the frame modalities, or None.
-    adaln:         [B,layers,H,6D] summed AdaLN params, or None.
-    rope_cos/sin:  [H,head_dim] rotary tables of the H future frames.
-    last_history_frame: [B,1,F] the anchor frame (used by ``x0_residual="last_history"``).
-    """
-
-    keys: tuple[Tensor, ...]
-    values: tuple[Tensor, ...]
-    bias: Tensor
-    film: Tensor | None
-    adaln: Tensor | None
-    rope_cos: Tensor
-    rope_sin: Tensor
-    last_history_frame: Tensor
-
-    @property
-    def batch_size(self) -> int:
-        return int(self.bias.shape[0])
-
-    @property
-    def horizon(self) -> int:
-        return int(self.rope_cos.shape[0])
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.keys[0].dtype
-
-    def to(self, dtype: torch.dtype) -> PreparedContext:
-        """A copy with every floating tensor cast to ``dtype`` (no copy when it already has it)."""
-
-        def cast(tensor: Tensor | None) -> Tensor | None:
-            return None if tensor is None else tensor.to(dtype)
-
-        return PreparedContext(
-            keys=tuple(key.to(dtype) for key in self.keys),
-            values=tuple(value.to(dtype) for value in self.values),
-            bias=self.bias.to(dtype),
-            film=cast(self.film),
-            adaln=cast(self.adaln),
-            rope_cos=self.rope_cos.to(dtype),
-            rope_sin=self.rope_sin.to(dtype),
-            last_history_frame=self.last_history_frame.to(dtype),
-        )
-
-
-def combine_modulations(
-    modulations: Sequence[FrameModulation], batch: int, frames: int, num_layers: int, hidden_dim: int
-) -> tuple[Tensor | None, Tensor | None]:
-    """Masked sum per kind: film [B,layers,H,2D] and adaln [B,layers,H,6D] (None where no modality has that kind).
-
-    The same rule as the backbone applies at every step (masked frames become exact
-    zeros, params of several modalities add up), done once per chunk here.
-    """
-    summed: dict[str, Tensor] = {}
-    for index, modulation in enumerate(modulations):
-        if not isinstance(modulation, FrameModulation):
-            raise ModelInputError(f"modulations[{index}]: expected FrameModulation, got {type(modulation).__name__}")
-        expected = (batch, num_layers, frames, modulation.num_chunks * hidden_dim)
-        if tuple(modulation.params.shape) != expected:
-            raise ModelInputError(
-                f"modulations[{index}].params ({modulation.kind}): expected "
-                f"[{','.join(map(str, expected))}] = [B,layers,H,{modulation.num_chunks}*D], "
-                f"got {list(modulation.params.shape)}"
-            )
-        frame_mask = modulation.mask.to(modulation.params.device)[:, None, :, None]  # [B,H] -> [B,1,H,1]
-        params = torch.where(frame_mask, modulation.params, 0.0)
-        previous = summed.get(modulation.kind)
-        summed[modulation.kind] = params if previous is None else previous + params
-    return summed.get("film"), summed.get("adaln")
+PreparedContext = StepContext
+"""The per-chunk context of the steps (the backbone's :class:`~omg_core.model.dit.StepContext`)."""
 
 
 def expand_branches(
@@ -318,65 +240,6 @@ class DiTCacheState:
         self.step += 1
 
 
-# (h, rope_cos, rope_sin, keys, values, bias, film, adaln) -> h after every block
-BlocksFn = Callable[..., Tensor]
-
-
-def run_blocks(
-    backbone: MotionDiT,
-    h: Tensor,
-    rope_cos: Tensor,
-    rope_sin: Tensor,
-    keys: tuple[Tensor, ...],
-    values: tuple[Tensor, ...],
-    bias: Tensor,
-    film: Tensor | None,
-    adaln: Tensor | None,
-) -> Tensor:
-    """The backbone's block stack on h [B,H,D] (the part the DiT cache skips and ``compile`` compiles)."""
-    for layer, block in enumerate(backbone.blocks):
-        h = block(
-            h,
-            rope_cos,
-            rope_sin,
-            keys[layer],
-            values[layer],
-            bias,
-            None if film is None else film[:, layer],
-            None if adaln is None else adaln[:, layer],
-        )
-    return h
-
-
-def embed_input(backbone: MotionDiT, x_t: Tensor, t: Tensor) -> Tensor:
-    """The blocks' input h [B,H,D] = input_proj([x_t, sinusoidal(t)]) (as :meth:`MotionDiT.denoise` computes it)."""
-    cfg = backbone.config
-    batch, frames, _ = x_t.shape
-    if t.dim() == 0:
-        t = t.expand(batch)  # [] -> [B]
-    # Embed t in at least fp32 (as the backbone does): in bf16 neighbouring timesteps collide.
-    t_dtype = torch.float64 if x_t.dtype == torch.float64 else torch.float32
-    t_embed = sinusoidal_timestep_embedding(t.to(x_t.device, t_dtype), cfg.timestep_embed_dim).to(x_t.dtype)  # [B,E]
-    t_embed = t_embed[:, None, :].expand(batch, frames, cfg.timestep_embed_dim)  # [B,E] -> [B,H,E]
-    return backbone.input_proj(torch.cat((x_t, t_embed), dim=-1))  # [B,H,F+E] -> [B,H,D]
-
-
-def cache_signal(h: Tensor, film: Tensor | None) -> Tensor:
-    """The DiT cache's signal: the blocks' input after the first block's FiLM (what its attention sees)."""
-    if film is None:
-        return h
-    scale, shift = film[:, 0].chunk(2, dim=-1)  # [B,layers,H,2D] -> 2 x [B,H,D]
-    return h * (1 + scale) + shift
-
-
-def output_head(backbone: MotionDiT, h: Tensor, prepared: PreparedContext) -> Tensor:
-    """x0_hat [B,H,F] from the blocks' output h [B,H,D]."""
-    x0_hat = backbone.output_proj(backbone.final_norm(h))  # [B,H,F]
-    if backbone.config.x0_residual == "last_history":
-        x0_hat = x0_hat + prepared.last_history_frame.to(x0_hat.dtype)  # [B,1,F] broadcast over H
-    return x0_hat
-
-
 def denoise_prepared(
     backbone: MotionDiT,
     x_t: Tensor,
@@ -386,23 +249,8 @@ def denoise_prepared(
     blocks: BlocksFn | None = None,
     cache: DiTCacheState | None = None,
 ) -> Tensor:
-    """One denoiser evaluation from a :class:`PreparedContext`: x_t [B,H,F], t [B] -> x0_hat [B,H,F].
-
-    Computes exactly what :meth:`MotionDiT.denoise` computes (the same operations in
-    the same order, so the result is bit-identical in fp32) but takes the
-    per-chunk parts precomputed: :func:`embed_input`, the block stack
-    (:func:`run_blocks`, or ``blocks``, a callable with its signature such as a
-    compiled one), :func:`output_head`. ``cache`` enables the DiT timestep cache.
-    """
-    h = embed_input(backbone, x_t, t)
-    film, adaln = prepared.film, prepared.adaln
-    if cache is not None and not cache.should_compute(cache_signal(h, film)):
-        return output_head(backbone, cache.reuse(h), prepared)
-    args = (h, prepared.rope_cos, prepared.rope_sin, prepared.keys, prepared.values, prepared.bias, film, adaln)
-    h_out = run_blocks(backbone, *args) if blocks is None else blocks(*args)
-    if cache is not None:
-        cache.store(h, h_out)
-    return output_head(backbone, h_out, prepared)
+    """One denoiser evaluation from a prepared context: :meth:`MotionDiT.denoise_step`, with the DiT ``cache``."""
+    return backbone.denoise_step(x_t, t, prepared, blocks=blocks, block_cache=cache)
 
 
 # --------------------------------------------------------------------------- the sampler
@@ -544,7 +392,7 @@ class GuidedSampler:
             # Freezing folds the (fixed) weights into the graph so inductor can prepack them for oneDNN.
             options = {"freezing": True} if backend == "inductor" else None
             self._step_blocks = torch.compile(
-                functools.partial(run_blocks, self.step_backbone()), backend=backend, dynamic=False, options=options
+                self.step_backbone().run_blocks, backend=backend, dynamic=False, options=options
             )
         return self._step_blocks
 
@@ -558,23 +406,8 @@ class GuidedSampler:
         own precision, then casts to the step dtype.
         """
         model = self.model
-        cfg = model.config
         encoded = model.encode_conditions(conditions)
-        cache = encoded.cache
-        batch = cache.batch_size
-        film, adaln = combine_modulations(encoded.modulations, batch, cfg.horizon, cfg.num_layers, cfg.hidden_dim)
-        param = next(model.backbone.parameters())
-        rope_cos, rope_sin = model.backbone.rope.cos_sin(cfg.horizon, device=param.device, dtype=param.dtype)
-        prepared = PreparedContext(
-            keys=tuple(key for key, _ in cache.kv),
-            values=tuple(value for _, value in cache.kv),
-            bias=cache.bias,
-            film=film,
-            adaln=adaln,
-            rope_cos=rope_cos,
-            rope_sin=rope_sin,
-            last_history_frame=cache.last_history_frame,
-        )
+        prepared = model.backbone.step_context(encoded.cache, encoded.modulations)
         step_dtype = self.step_dtype
         return prepared if step_dtype == prepared.dtype else prepared.to(step_dtype)
 

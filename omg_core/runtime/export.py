@@ -15,7 +15,8 @@ PyTorch, and their result enters the graph as plain tensors::
              block_residual [B,H,D] float32 (what the block stack added: the DiT cache reuses it)
 
 ``B`` (the CFG-batched batch) and ``N`` (context tokens) are dynamic; ``H`` is
-the model's horizon. The graph traces :func:`denoise_prepared`, the same code
+the model's horizon. The graph traces the backbone's own step stages
+(:meth:`~omg_core.model.dit.MotionDiT.embed_input`, ``run_blocks``, ``output_head``), the same code
 the PyTorch sampler runs. The file carries metadata (``omg.*`` keys): format,
 omg version, preset, backbone config, modality configs, dims, input names,
 normalizer statistics and the source checkpoint, so a deployment needs only
@@ -55,10 +56,6 @@ from omg_core.motion.normalizer import Normalizer
 from omg_core.runtime.acceleration import (
     DiTCacheState,
     PreparedContext,
-    cache_signal,
-    embed_input,
-    output_head,
-    run_blocks,
 )
 
 __all__ = [
@@ -132,9 +129,9 @@ class DenoiseGraph(nn.Module):
             rope_sin=rope_sin,
             last_history_frame=last_history_frame,
         )
-        h = embed_input(backbone, x_t, t)
-        h_out = run_blocks(backbone, h, rope_cos, rope_sin, prepared.keys, prepared.values, bias, film, adaln)
-        return output_head(backbone, h_out, prepared), h_out - h
+        h = backbone.embed_input(x_t, t)
+        h_out = backbone.run_blocks(h, rope_cos, rope_sin, prepared.keys, prepared.values, bias, film, adaln)
+        return backbone.output_head(h_out, last_history_frame), h_out - h
 
 
 def modulation_kinds(model: OMGDenoiser) -> tuple[bool, bool]:
@@ -509,9 +506,9 @@ class OnnxDenoiser:
         if cache is not None:
             if backbone is None:
                 raise ExportError("the DiT cache with the ONNX backend needs the model's backbone for the projections")
-            h = embed_input(backbone, x_t.float(), t)
-            if not cache.should_compute(cache_signal(h, prepared.film)):
-                return output_head(backbone, cache.reuse(h), prepared).float()
+            h = backbone.embed_input(x_t.float(), t)
+            if not cache.should_compute(backbone.cache_signal(h, prepared.film)):
+                return backbone.output_head(cache.reuse(h), prepared.last_history_frame).float()
         tensors = {"x_t": x_t, "t": t.to(torch.int64), **_prepared_inputs(prepared)}
         for name in ("film", "adaln"):
             if name in self.input_names and name not in tensors:
