@@ -56,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--opening-frames", type=int, default=30, help="History starting in these first frames.")
     parser.add_argument("--opening-share", type=float, default=0.25, help="Share of samples that are openings.")
     parser.add_argument("--history-noise", type=float, default=0.3)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (1 is fastest on a busy 2-core host).")
     args = parser.parse_args(argv)
 
     from torch.utils.data import Subset
@@ -83,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
             "checkpoint.keep_last": 4,
             "validation.every": 500,
             "validation.max_batches": 8,
+            "num_threads": args.threads,
         },
     )
     resume = (args.out / "checkpoints").is_dir()
