@@ -29,7 +29,16 @@ from omg_core.model.conditioning import (
     ModelInputError,
 )
 
-__all__ = ["AdaLNAdapter", "ContextProjector", "FiLMAdapter", "FrameAdapter", "FrameMLPEncoder", "zero_module"]
+__all__ = [
+    "AdaLNAdapter",
+    "ContextProjector",
+    "FiLMAdapter",
+    "FrameAdapter",
+    "FrameEmbedder",
+    "FrameMLPEncoder",
+    "PerLayerFiLMAdapter",
+    "zero_module",
+]
 
 ModuleT = TypeVar("ModuleT", bound=nn.Module)
 
@@ -207,3 +216,66 @@ class FrameMLPEncoder(nn.Module):
                 f"{self.name} encoder: expected Condition.value [B,H,{self.in_dim}], got {list(value.shape)}"
             )
         return self.mlp(value)  # [B,H,in_dim] -> [B,H,width]
+
+
+class FrameEmbedder(nn.Module):
+    """Condition value ``[B,H,in_dim]`` -> ``[B,H,width]``: LayerNorm -> Linear(2·width) -> SiLU -> dropout -> Linear.
+
+    The official OMG release's per-frame embedder of a frame modality (its ``audio_embedder`` and
+    ``human_motion_embedder``); ``net`` keeps the release's layer indices (0, 1, 4 hold parameters).
+    """
+
+    def __init__(self, in_dim: int, width: int, *, dropout: float = 0.0, name: str) -> None:
+        super().__init__()
+        _check_positive(f"{name} embedder in_dim", in_dim)
+        _check_positive(f"{name} embedder width", width)
+        self.in_dim = in_dim
+        self.width = width
+        self.name = name
+        self.net = nn.Sequential(
+            nn.LayerNorm(in_dim),
+            nn.Linear(in_dim, 2 * width),
+            nn.SiLU(),
+            nn.Dropout(dropout),
+            nn.Linear(2 * width, width),
+        )
+
+    def forward(self, condition: Condition) -> Tensor:
+        value = condition.value
+        if value.dim() != 3 or value.shape[2] != self.in_dim:
+            raise ModelInputError(
+                f"{self.name} embedder: expected Condition.value [B,H,{self.in_dim}], got {list(value.shape)}"
+            )
+        return self.net(value)  # [B,H,in_dim] -> [B,H,width]
+
+
+class PerLayerFiLMAdapter(nn.Module):
+    """Per-frame features [B,H,D] -> FiLM params [B,layers,H,2D], one LayerNorm -> Linear(D, 2D) per block.
+
+    The official OMG release's ``audio_film`` / ``human_motion_film`` (a backbone with
+    ``film_injection="pre_mlp_tanh"`` applies them as ``x·(1+tanh(Σ scale))+Σ shift``). Every block's
+    Linear is zero-initialized: a fresh adapter leaves the backbone's output unchanged.
+    """
+
+    kind: ClassVar[str] = "film"
+
+    def __init__(self, hidden_dim: int, num_layers: int) -> None:
+        super().__init__()
+        _check_positive("PerLayerFiLMAdapter.hidden_dim", hidden_dim)
+        _check_positive("PerLayerFiLMAdapter.num_layers", num_layers)
+        self.hidden_dim = hidden_dim
+        self.num_layers = num_layers
+        self.layers = nn.ModuleList(
+            nn.Sequential(nn.LayerNorm(hidden_dim), zero_module(nn.Linear(hidden_dim, FILM_CHUNKS * hidden_dim)))
+            for _ in range(num_layers)
+        )
+
+    def forward(self, features: Tensor, mask: Tensor) -> FrameModulation:
+        """features [B,H,D], mask [B,H] or [B] bool -> FrameModulation(film, params [B,layers,H,2D])."""
+        if features.dim() != 3 or features.shape[2] != self.hidden_dim:
+            raise ModelInputError(f"PerLayerFiLMAdapter: expected features [B,H,{self.hidden_dim}], got {_shape(features)}")
+        batch, frames, _ = features.shape
+        mask = _expand_mask("PerLayerFiLMAdapter", mask, batch, frames)
+        x = torch.where(mask[..., None], features, 0.0)  # padded frames may hold anything: zero them first
+        params = torch.stack([layer(x) for layer in self.layers], dim=1)  # layers x [B,H,2D] -> [B,layers,H,2D]
+        return FrameModulation(kind="film", params=params, mask=mask)

@@ -38,6 +38,9 @@ class MotionDiTConfig(BaseModel):
             "(the official release's q/|q|·sqrt(head_dim) after RoPE). Older configs' true/false mean rms/none."
         ),
     )
+    cross_qk_norm: QKNorm | None = Field(
+        None, description="The cross-attention's QK norm when it differs from qk_norm (None: the same)."
+    )
     dropout: float = Field(0.0, ge=0.0, lt=1.0, description="Attention-probability and residual dropout.")
     rope_base: float = Field(10000.0, gt=1.0, description="RoPE frequency base.")
     timestep_embedding: Literal["sinusoidal", "sinusoidal_mlp"] = Field(
@@ -93,6 +96,10 @@ class MotionDiTConfig(BaseModel):
         if self.timestep_embed_dim % 2 != 0:
             raise ValueError(f"timestep_embed_dim ({self.timestep_embed_dim}) must be even (cos/sin halves)")
         return self
+
+    @property
+    def cross_attention_qk_norm(self) -> QKNorm:
+        return self.qk_norm if self.cross_qk_norm is None else self.cross_qk_norm
 
     @property
     def head_dim(self) -> int:

@@ -165,13 +165,20 @@ class OMGDenoiser(nn.Module):
         cache = self.backbone.encode_context(history, context)
         return EncodedConditions(cache, tuple(modulations))
 
-    def denoise(self, x_t: Tensor, t: Tensor, encoded: EncodedConditions) -> Tensor:
-        """x_t [B,H,F], t [B] -> x0_hat [B,H,F] from precomputed conditions."""
-        return self.backbone.denoise(x_t, t, encoded.cache, encoded.modulations)
+    def denoise(
+        self, x_t: Tensor, t: Tensor, encoded: EncodedConditions, *, frame_valid: Tensor | None = None
+    ) -> Tensor:
+        """x_t [B,H,F], t [B] or [B,H] -> x0_hat [B,H,F] from precomputed conditions.
 
-    def forward(self, x_t: Tensor, t: Tensor, conditions: Mapping[str, Condition]) -> Tensor:
+        frame_valid: [B,H] bool, False on padded frames (None: every frame is real).
+        """
+        return self.backbone.denoise(x_t, t, encoded.cache, encoded.modulations, frame_valid=frame_valid)
+
+    def forward(
+        self, x_t: Tensor, t: Tensor, conditions: Mapping[str, Condition], *, frame_valid: Tensor | None = None
+    ) -> Tensor:
         """x0_hat [B,H,F]: the ``model_fn`` signature guidance and samplers call."""
-        return self.denoise(x_t, t, self.encode_conditions(conditions))
+        return self.denoise(x_t, t, self.encode_conditions(conditions), frame_valid=frame_valid)
 
     # --------------------------------------------------------------- checkpoints
 

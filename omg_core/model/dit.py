@@ -187,7 +187,9 @@ class MotionDiTBlock(nn.Module):
         self.norm_self = nn.LayerNorm(dim)
         self.self_attn = SelfAttention(dim, config.num_heads, qk_norm=config.qk_norm, dropout=config.dropout)
         self.norm_cross = nn.LayerNorm(dim)
-        self.cross_attn = CrossAttention(dim, config.num_heads, qk_norm=config.qk_norm, dropout=config.dropout)
+        self.cross_attn = CrossAttention(
+            dim, config.num_heads, qk_norm=config.cross_attention_qk_norm, dropout=config.dropout
+        )
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = MLP(dim, config.mlp_hidden_dim, dropout=config.dropout)
         self.residual_dropout = nn.Dropout(config.dropout)

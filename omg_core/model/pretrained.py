@@ -71,6 +71,14 @@ class CheckpointConfig(BaseModel):
     modalities: list[AnyModalityConfig] = Field(default_factory=list)
     fps: float = Field(30.0, gt=0, description="Motion frame rate the model was trained at.")
     has_normalizer: bool = False
+    sampling_profile: Literal["omg", "official"] = Field(
+        "omg",
+        description=(
+            "How generation samples by default. 'omg': our DDIM spacing, data-range clipping, seam blending, plan "
+            "ensembling and recommended guidance. 'official' (imported official checkpoints): the release's DDIM "
+            "timesteps round(k·999/49) and alphas, its guidance defaults, none of our extras unless asked for."
+        ),
+    )
     recommended_guidance: dict[str, Annotated[float, Field(ge=0.0, allow_inf_nan=False)]] = Field(
         default_factory=dict,
         description=(

@@ -47,6 +47,7 @@ from omg_core.plugins.spec import (
     ModalityConfig,
     ModalityModule,
     ModalitySpec,
+    OfficialKeys,
     validate_modality_name,
     validate_modality_spec,
 )
@@ -64,6 +65,7 @@ __all__ = [
     "ModalityConfig",
     "ModalityModule",
     "ModalitySpec",
+    "OfficialKeys",
     "PluginInfo",
     "PluginStatus",
     "UnknownModalityError",

@@ -43,6 +43,7 @@ from omg_core.model.conditioning import Condition, ContextTokens, FrameModulatio
 
 __all__ = [
     "INTERFACES",
+    "OfficialKeys",
     "RESERVED_MODALITY_NAMES",
     "ConditionError",
     "Interface",
@@ -110,6 +111,43 @@ class ModalityConfig(BaseModel):
         if not (math.isfinite(value) and value >= 0.0):
             raise ValueError(f"guidance_scale must be finite and >= 0, got {value}")
         return value
+
+
+@dataclass(frozen=True)
+class OfficialKeys:
+    """Where a modality's weights live in an official OMG release checkpoint (``omg import official``).
+
+    keys: pairs ``(official key, key in this modality's ModalityModule state_dict)``; ``{layer}`` in
+        both stands for every block index. Import copies each tensor; export writes it back.
+    detect: an official key (no ``{layer}``) whose presence means the checkpoint has this modality.
+    absent_keys: official keys (``{layer}`` allowed) that the release's denoiser holds even when it was
+        built without this modality (never trained, zero); import ignores them then, export writes zeros.
+    options: extra ``omg import official`` options this modality reads, ``(option, description)`` pairs
+        (e.g. ``("text-encoder", "local T5 directory")``); passed to :meth:`ModalitySpec.official_config`.
+    frozen: official key prefixes of a frozen pretrained encoder the plugin loads itself (e.g. the
+        release's T5); import drops them, export does not write them.
+    """
+
+    keys: tuple[tuple[str, str], ...]
+    detect: str
+    absent_keys: tuple[str, ...] = ()
+    options: tuple[tuple[str, str], ...] = ()
+    frozen: tuple[str, ...] = ()
+
+    def expand(self, num_layers: int) -> list[tuple[str, str]]:
+        """``keys`` with ``{layer}`` expanded over the blocks, in order."""
+        out: list[tuple[str, str]] = []
+        for official, ours in self.keys:
+            layers = range(num_layers) if "{layer}" in official else (None,)
+            out.extend((official.format(layer=i), ours.format(layer=i)) for i in layers)
+        return out
+
+    def expand_absent(self, num_layers: int) -> list[str]:
+        out: list[str] = []
+        for official in self.absent_keys:
+            layers = range(num_layers) if "{layer}" in official else (None,)
+            out.extend(official.format(layer=i) for i in layers)
+        return out
 
 
 @dataclass(frozen=True)
@@ -304,6 +342,18 @@ class ModalitySpec(ABC):
         a mapping), with errors naming the file.
         """
         return value
+
+    def official_keys(self) -> OfficialKeys | None:
+        """Optional: this modality's place in official OMG release checkpoints (None: it has none)."""
+        return None
+
+    def official_config(self, shapes: dict[str, tuple[int, ...]], options: dict[str, str]) -> ModalityConfig:
+        """The config of this modality in an imported official checkpoint.
+
+        ``shapes`` maps every official state-dict key to its shape; ``options`` holds the values of the
+        options named in :attr:`OfficialKeys.options` that the user gave.
+        """
+        raise PluginError(f"modality {self.name!r} has no official counterpart")
 
     def build_module(self, config: ModalityConfig, hidden_dim: int, num_layers: int) -> ModalityModule:
         """Encoder and adapter in one module, applied the way the backbone expects (see :class:`ModalityModule`)."""

@@ -34,9 +34,9 @@ import torch.nn.functional as F
 from pydantic import Field
 from torch import Tensor, nn
 
-from omg_core.model.adapters import FiLMAdapter
+from omg_core.model.adapters import FiLMAdapter, FrameEmbedder, PerLayerFiLMAdapter
 from omg_core.model.conditioning import Condition
-from omg_core.plugins.spec import ConditionError, ModalityConfig, ModalitySpec
+from omg_core.plugins.spec import ConditionError, ModalityConfig, ModalitySpec, OfficialKeys
 from omg_modalities.audio.features import (
     FEATURE_DIM,
     FEATURE_NAMES,
@@ -50,6 +50,7 @@ from omg_modalities.audio.io import read_audio
 __all__ = ["AudioConfig", "AudioEncoder", "AudioSpec", "file_features", "validate_features"]
 
 _FEATURE_CACHE_SIZE = 16
+OFFICIAL_DROPOUT = 0.1  # the release's denoiser dropout, which its embedders share
 _EXAMPLE_SAMPLE_RATE = 22050
 
 
@@ -75,6 +76,12 @@ class AudioConfig(ModalityConfig):
         ge=1,
         description="Output width of the LayerNorm + MLP encoder (input of the FiLM adapter); None: the "
         "backbone's hidden width, as in the paper.",
+    )
+    architecture: Literal["omg", "official"] = Field(
+        "omg",
+        description="'omg': LayerNorm + GELU MLP encoder and an MLP emitting every block's FiLM. 'official': the "
+        "release's embedder (LayerNorm, Linear to 2D, SiLU, dropout 0.1, Linear to D) and one LayerNorm + Linear "
+        "FiLM per block (encoder_dim does not apply).",
     )
 
 
@@ -247,10 +254,32 @@ class AudioSpec(ModalitySpec):
         )
 
     def build_encoder(self, config: AudioConfig, hidden_dim: int) -> nn.Module:
+        if config.architecture == "official":
+            return FrameEmbedder(FEATURE_DIM, hidden_dim, dropout=OFFICIAL_DROPOUT, name=self.name)
         return AudioEncoder(config.encoder_dim or hidden_dim)
 
     def build_adapter(self, config: AudioConfig, hidden_dim: int, num_layers: int) -> nn.Module:
+        if config.architecture == "official":
+            return PerLayerFiLMAdapter(hidden_dim, num_layers)
         return FiLMAdapter(config.encoder_dim or hidden_dim, hidden_dim, num_layers)
+
+    def official_keys(self) -> OfficialKeys:
+        return OfficialKeys(
+            keys=(
+                *((f"audio_embedder.{i}.{p}", f"encoder.net.{i}.{p}") for i in (0, 1, 4) for p in ("weight", "bias")),
+                *(
+                    (f"denoiser.layers.{{layer}}.audio_film.{i}.{p}", f"adapter.layers.{{layer}}.{i}.{p}")
+                    for i in (0, 1)
+                    for p in ("weight", "bias")
+                ),
+            ),
+            detect="audio_embedder.1.weight",
+            absent_keys=tuple(f"denoiser.layers.{{layer}}.audio_film.{i}.{p}" for i in (0, 1) for p in ("weight", "bias")),
+        )
+
+    def official_config(self, shapes: dict[str, tuple[int, ...]], options: dict[str, str]) -> AudioConfig:
+        # The release: audio_mask_prob 0.1, and a per-modality guidance default of 1.0.
+        return AudioConfig(architecture="official", dropout=0.1, guidance_scale=1.0)
 
     def null_condition(self, config: AudioConfig, batch_size: int, horizon: int) -> Condition:
         return Condition(

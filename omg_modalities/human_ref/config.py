@@ -28,3 +28,9 @@ class HumanRefConfig(ModalityConfig):
     adapter: Literal["film", "adaln"] = Field(
         "film", description="Zero-init per-layer modulation: FiLM (the paper's) or AdaLN (shift, scale, gate)."
     )
+    architecture: Literal["omg", "official"] = Field(
+        "omg",
+        description="'omg': the MLP encoder and adapter above. 'official': the release's embedder (LayerNorm, "
+        "Linear to 2D, SiLU, dropout 0.1, Linear to D) and one LayerNorm + Linear FiLM per block (encoder_dim, "
+        "encoder_layers and adapter do not apply).",
+    )

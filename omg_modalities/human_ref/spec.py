@@ -8,9 +8,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from omg_core.model.adapters import AdaLNAdapter, FiLMAdapter
+from omg_core.model.adapters import AdaLNAdapter, FiLMAdapter, FrameEmbedder, PerLayerFiLMAdapter
 from omg_core.model.conditioning import Condition
-from omg_core.plugins.spec import ConditionError, ModalitySpec
+from omg_core.plugins.spec import ConditionError, ModalitySpec, OfficialKeys
 from omg_modalities.human_ref.canonical import FEATURE_DIM, human_anchor_qpos, human_ref_features
 from omg_modalities.human_ref.config import HumanRefConfig
 from omg_modalities.human_ref.encoder import FrameMLPEncoder
@@ -94,13 +94,42 @@ class HumanRefSpec(ModalitySpec):
         return config.encoder_dim if config.encoder_dim is not None else hidden_dim
 
     def build_encoder(self, config: HumanRefConfig, hidden_dim: int) -> nn.Module:
+        if config.architecture == "official":
+            return FrameEmbedder(FEATURE_DIM, hidden_dim, dropout=0.1, name=self.name)
         return FrameMLPEncoder(
             FEATURE_DIM, self._encoder_dim(config, hidden_dim), config.encoder_layers, name=self.name
         )
 
     def build_adapter(self, config: HumanRefConfig, hidden_dim: int, num_layers: int) -> nn.Module:
+        if config.architecture == "official":
+            return PerLayerFiLMAdapter(hidden_dim, num_layers)
         adapter = FiLMAdapter if config.adapter == "film" else AdaLNAdapter
         return adapter(self._encoder_dim(config, hidden_dim), hidden_dim, num_layers)
+
+    def official_keys(self) -> OfficialKeys:
+        # The release calls this modality "human_motion" (66-D: 22 joints x xyz).
+        return OfficialKeys(
+            keys=(
+                *(
+                    (f"human_motion_embedder.{i}.{p}", f"encoder.net.{i}.{p}")
+                    for i in (0, 1, 4)
+                    for p in ("weight", "bias")
+                ),
+                *(
+                    (f"denoiser.layers.{{layer}}.human_motion_film.{i}.{p}", f"adapter.layers.{{layer}}.{i}.{p}")
+                    for i in (0, 1)
+                    for p in ("weight", "bias")
+                ),
+            ),
+            detect="human_motion_embedder.1.weight",
+            absent_keys=tuple(
+                f"denoiser.layers.{{layer}}.human_motion_film.{i}.{p}" for i in (0, 1) for p in ("weight", "bias")
+            ),
+        )
+
+    def official_config(self, shapes: dict[str, tuple[int, ...]], options: dict[str, str]) -> HumanRefConfig:
+        # The release: human_motion_mask_prob 0.5, and a per-modality guidance default of 1.0.
+        return HumanRefConfig(architecture="official", dropout=0.5, guidance_scale=1.0)
 
     def null_condition(self, config: HumanRefConfig, batch_size: int, horizon: int) -> Condition:
         return Condition(

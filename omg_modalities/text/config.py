@@ -44,6 +44,15 @@ class TextConfig(ModalityConfig):
         description="Width of the encoder's token embeddings (T5-Base: 768); checked against the encoder on load.",
     )
 
+    null_prompt: str | None = Field(
+        None,
+        description=(
+            "What a dropped text (training dropout, the guidance null branch) feeds. None: no token at all "
+            "(omg). '': the encoding of the empty prompt, one end-of-sequence token (the official release's "
+            "null branch; imported official checkpoints use it)."
+        ),
+    )
+
     @field_validator("encoder")
     @classmethod
     def _encoder_is_not_blank(cls, value: str) -> str:

@@ -74,10 +74,11 @@ class TextEncoder(nn.Module):
     not encoded at all; their tokens are zeros and fully masked.
     """
 
-    def __init__(self, encoder: str, embed_dim: int) -> None:
+    def __init__(self, encoder: str, embed_dim: int, *, null_prompt: str | None = None) -> None:
         super().__init__()
         self.encoder_name = encoder
         self.embed_dim = embed_dim
+        self.null_prompt = null_prompt
         self.register_buffer("_placement", torch.empty(0), persistent=False)
 
     def extra_repr(self) -> str:
@@ -94,18 +95,35 @@ class TextEncoder(nn.Module):
             )
         return handle
 
+    def _null_tokens(self) -> tuple[int, ...]:
+        from omg_modalities.text.frozen import load_tokenizer
+
+        return tuple(load_tokenizer(self.encoder_name)(self.null_prompt)["input_ids"])
+
     def forward(self, condition: Condition) -> ContextTokens:
         ids, real, valid = validate_text_condition(condition)
         batch, length = ids.shape
         placement = self._placement
         tokens = torch.zeros(batch, length, self.embed_dim, device=placement.device, dtype=placement.dtype)
-        real_cpu = real.cpu()
-        rows = valid.any(dim=1).cpu().nonzero().flatten().tolist()
+        real_cpu, valid_cpu = real.cpu(), valid.cpu()
+        rows = valid_cpu.any(dim=1).nonzero().flatten().tolist()
+        sequences = [tuple(ids.cpu()[row][real_cpu[row]].tolist()) for row in rows]
+        positions = [real_cpu[row].nonzero().flatten() for row in rows]  # [n] real-token positions per row
+        if self.null_prompt is not None:
+            # A text that is there but dropped reads the empty prompt's tokens (the official null branch).
+            dropped = (real_cpu.any(dim=1) & ~valid_cpu.any(dim=1)).nonzero().flatten().tolist()
+            if dropped:
+                null = self._null_tokens()
+                if len(null) > length:
+                    raise ConditionError(f"text: the null prompt has {len(null)} tokens, more than max_length {length}")
+                rows += dropped
+                sequences += [null] * len(dropped)
+                positions += [torch.arange(len(null))] * len(dropped)
+                valid_cpu = valid_cpu.clone()
+                for row in dropped:
+                    valid_cpu[row, : len(null)] = True
         if rows:
-            ids_cpu = ids.cpu()
-            sequences = [tuple(ids_cpu[row][real_cpu[row]].tolist()) for row in rows]
             embeddings = self.frozen().encode(sequences)
-            for row, embedding in zip(rows, embeddings, strict=True):
-                positions = real_cpu[row].nonzero().flatten().to(placement.device)  # [n] real-token positions
-                tokens[row, positions] = embedding.to(device=placement.device, dtype=placement.dtype)
-        return ContextTokens(tokens=tokens, mask=valid.to(placement.device))
+            for row, embedding, where in zip(rows, embeddings, positions, strict=True):
+                tokens[row, where.to(placement.device)] = embedding.to(device=placement.device, dtype=placement.dtype)
+        return ContextTokens(tokens=tokens, mask=valid_cpu.to(placement.device))

@@ -10,7 +10,7 @@ from torch import nn
 
 from omg_core.model.adapters import ContextProjector
 from omg_core.model.conditioning import Condition
-from omg_core.plugins import ConditionError, ModalitySpec
+from omg_core.plugins import ConditionError, ModalitySpec, OfficialKeys
 from omg_modalities.text.config import TextConfig
 from omg_modalities.text.frozen import load_tokenizer
 from omg_modalities.text.modeling import ATTENTION_MASK_KEY, TextEncoder
@@ -18,6 +18,8 @@ from omg_modalities.text.modeling import ATTENTION_MASK_KEY, TextEncoder
 __all__ = ["TextSpec"]
 
 _EXAMPLE_PROMPT = "a person does a karate front kick, then steps back"
+# The official release's text encoder (its configs name a local copy of it, ``t5-base-local``).
+OFFICIAL_TEXT_ENCODER = "google-t5/t5-base"
 
 
 class TextSpec(ModalitySpec):
@@ -84,7 +86,7 @@ class TextSpec(ModalitySpec):
         )
 
     def build_encoder(self, config: TextConfig, hidden_dim: int) -> nn.Module:
-        return TextEncoder(config.encoder, config.embed_dim)
+        return TextEncoder(config.encoder, config.embed_dim, null_prompt=config.null_prompt)
 
     def build_adapter(self, config: TextConfig, hidden_dim: int, num_layers: int) -> nn.Module:
         return ContextProjector(config.embed_dim, hidden_dim)
@@ -98,3 +100,26 @@ class TextSpec(ModalitySpec):
 
     def example_input(self, config: TextConfig, horizon: int, fps: float) -> str:
         return _EXAMPLE_PROMPT
+
+    def official_keys(self) -> OfficialKeys:
+        # The release's denoiser projects the frozen T5 tokens itself (text_proj); T5 is loaded by us.
+        return OfficialKeys(
+            keys=(("denoiser.text_proj.weight", "adapter.proj.weight"), ("denoiser.text_proj.bias", "adapter.proj.bias")),
+            detect="denoiser.text_proj.weight",
+            options=(("text-encoder", "local directory (or hub id) of the T5 encoder and its tokenizer; default t5-base"),),
+            # The release stores its frozen T5 (never trained: requires_grad off) as text_encoder.*; the same
+            # t5-base is loaded from --text-encoder instead, so those 100 tensors are not copied.
+            frozen=("text_encoder.",),
+        )
+
+    def official_config(self, shapes: dict[str, tuple[int, ...]], options: dict[str, str]) -> TextConfig:
+        # The release: FrozenT5TextEncoder(t5-base, max_length 50), text_mask_prob 0.3, cfg_scale 2.5, and its
+        # guidance null branch encodes the empty prompt (one EOS token) rather than masking every token.
+        return TextConfig(
+            encoder=options.get("text-encoder", OFFICIAL_TEXT_ENCODER),
+            embed_dim=int(shapes["denoiser.text_proj.weight"][1]),
+            max_length=50,
+            dropout=0.3,
+            guidance_scale=2.5,
+            null_prompt="",
+        )
