@@ -121,15 +121,20 @@ def save_pretrained(
     fps: float = 30.0,
     metadata: dict[str, Any] | None = None,
     recommended_guidance: dict[str, float] | None = None,
+    sampling_profile: str = "omg",
+    preset: str | None = None,
 ) -> Path:
     """Write ``model`` (and its normalizer) as a checkpoint directory, atomically; returns its path.
 
     recommended_guidance: per-modality guidance scales the model was tuned for
         (:attr:`CheckpointConfig.recommended_guidance`); generation uses them when a call gives none.
+    sampling_profile: how generation samples by default (:attr:`CheckpointConfig.sampling_profile`).
+    preset: the backbone preset to record (default: the preset the backbone config equals, if any).
     """
     target = Path(directory)
     config = CheckpointConfig(
-        preset=_preset_of(model.config),
+        preset=preset if preset is not None else _preset_of(model.config),
+        sampling_profile=sampling_profile,
         backbone=model.config,
         modalities=list(model.modality_configs.values()),
         fps=fps,

@@ -56,7 +56,9 @@ from omg_core.motion.g1 import G1, QPOS_DIM
 from omg_core.motion.io import Motion, save_motion
 from omg_core.motion.normalizer import Normalizer
 from omg_core.plugins.manager import UnknownModalityError, get_modality
+from omg_core.diffusion.scheduler import DDIMScheduler
 from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler
+from omg_core.runtime.profiles import PROFILES, SamplingProfile, sampling_profile
 from omg_core.runtime.streaming import (
     PlanContext,
     StreamChunk,
@@ -86,11 +88,11 @@ DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "assets" / "models" / 
 
 GuidanceSpec = Guidance | float | int | str | Mapping[str, float] | None
 
-DEFAULT_SEAM_BLEND_FRAMES = 8
+DEFAULT_SEAM_BLEND_FRAMES = PROFILES["omg"].seam_blend_frames
 """Frames over which a plan's jump away from its history fades out (:func:`blend_plan_start`)."""
 
 
-DEFAULT_ENSEMBLE_DECAY = 0.5
+DEFAULT_ENSEMBLE_DECAY = PROFILES["omg"].ensemble_decay
 """Weight decay per replan of overlapping plans' frames (:func:`ensemble_plans`); inf: the newest plan only."""
 
 
@@ -136,6 +138,20 @@ def _check_clip_x0(clip: Any, normalizer: Normalizer) -> bool:
             "to; a normalizer computed by `omg data build` has one (docs/formats.md, normalizer.safetensors)"
         )
     return clip
+
+
+def _check_initial_noise(noise: Any, horizon: int, feature_dim: int) -> np.ndarray | None:
+    """(plans, H, F) float32 starting noise, or None."""
+    if noise is None:
+        return None
+    if isinstance(noise, torch.Tensor):
+        noise = noise.detach().cpu().numpy()
+    array = np.asarray(noise, dtype=np.float32)
+    if array.ndim != 3 or array.shape[1:] != (horizon, feature_dim) or not np.isfinite(array).all():
+        raise ConfigError(
+            f"initial_noise: expected finite (plans, {horizon}, {feature_dim}) starting noise, got {array.shape}"
+        )
+    return array
 
 
 def _check_seam_blend(frames: Any) -> int:
@@ -234,6 +250,7 @@ def resolve_guidance(
     *,
     known: list[str] | None = None,
     recommended: Mapping[str, float] | None = None,
+    lone_modality_global: bool = True,
 ) -> Guidance:
     """The :class:`Guidance` for a plan whose conditions are ``present``.
 
@@ -246,6 +263,8 @@ def resolve_guidance(
         for modalities absent from this plan are ignored, the others fall back to
         their recommended or configured defaults); a :class:`Guidance` as is.
     known: modality names that may appear in a mapping (default: any).
+    lone_modality_global: False (the official profile): a lone modality without a scale is guided by
+        its configured per-modality scale, as the official release does, not by the global 2.5.
     """
     recommended = dict(recommended or {})
     if isinstance(spec, str):
@@ -261,7 +280,7 @@ def resolve_guidance(
     if spec is None:
         if not present:
             return Guidance.none()
-        if len(present) == 1:
+        if len(present) == 1 and lone_modality_global:
             return Guidance.global_scale(recommended.get(present[0], DEFAULT_GUIDANCE_SCALE))
         return Guidance.from_modality_defaults({**default_scales, **recommended})
     if isinstance(spec, bool):
@@ -333,9 +352,10 @@ class OMG:
         acceleration: AccelerationConfig | None = None,
         robot: G1 | None = None,
         onnx: str | os.PathLike | OnnxDenoiser | None = None,
-        seam_blend_frames: int = DEFAULT_SEAM_BLEND_FRAMES,
-        ensemble_decay: float = DEFAULT_ENSEMBLE_DECAY,
+        seam_blend_frames: int | None = None,
+        ensemble_decay: float | None = None,
         clip_x0: bool | None = None,
+        sampling_profile: str | None = None,
     ) -> None:
         if not isinstance(model, OMGDenoiser):
             raise ConfigError(f"OMG needs an OMGDenoiser, got {type(model).__name__}")
@@ -354,9 +374,13 @@ class OMG:
             from omg_core.runtime.export import OnnxDenoiser
 
             self.onnx = onnx if isinstance(onnx, OnnxDenoiser) else OnnxDenoiser(onnx)
-        self.seam_blend_frames = _check_seam_blend(seam_blend_frames)
-        self.ensemble_decay = _check_ensemble_decay(ensemble_decay)
-        self.clip_x0 = _check_clip_x0(clip_x0, self.normalizer)
+        if sampling_profile is None:
+            sampling_profile = config.sampling_profile if config is not None else "omg"
+        self.profile: SamplingProfile = globals()["sampling_profile"](sampling_profile)
+        profile = self.profile
+        self.seam_blend_frames = _check_seam_blend(profile.seam_blend_frames if seam_blend_frames is None else seam_blend_frames)
+        self.ensemble_decay = _check_ensemble_decay(profile.ensemble_decay if ensemble_decay is None else ensemble_decay)
+        self.clip_x0 = _check_clip_x0(profile.clip_x0 if clip_x0 is None else clip_x0, self.normalizer)
         self._x0_projection = DataRangeProjection(self.normalizer) if self.normalizer.has_range else None
         self._samplers: dict[AccelerationConfig, GuidedSampler] = {}
 
@@ -370,9 +394,11 @@ class OMG:
         acceleration: AccelerationConfig | None = None,
         robot: G1 | str | os.PathLike | None = None,
         onnx: str | os.PathLike | None = None,
-        seam_blend_frames: int = DEFAULT_SEAM_BLEND_FRAMES,
-        ensemble_decay: float = DEFAULT_ENSEMBLE_DECAY,
+        seam_blend_frames: int | None = None,
+        ensemble_decay: float | None = None,
         clip_x0: bool | None = None,
+        sampling_profile: str | None = None,
+        import_options: Mapping[str, Any] | None = None,
     ) -> OMG:
         """Load a checkpoint directory or Hugging Face hub id (None: the model shipped in the package).
 
@@ -388,6 +414,12 @@ class OMG:
         clip_x0: keep every denoising step's x0 prediction inside the training data's per-channel
             range, the root rotation a rotation (:class:`DataRangeProjection`); None: on when the
             checkpoint's normalizer records that range (``low`` / ``high``), False: off (the paper).
+        sampling_profile: ``"omg"`` or ``"official"`` (:mod:`omg_core.runtime.profiles`): the defaults of the
+            three options above, the DDIM timesteps and the guidance defaults; None: the checkpoint's own
+            (``official`` for imported official checkpoints). An explicit option above always wins.
+        import_options: for an official ``.ckpt`` path (converted on the fly into the user cache, once):
+            ``exp``, ``stats``, ``num_heads`` and the modalities' options (e.g. ``{"text-encoder": DIR}``),
+            as ``omg import official`` takes them.
         """
         from omg_core.model.pretrained import load_pretrained
 
@@ -398,6 +430,12 @@ class OMG:
                     "e.g. OMG.from_pretrained('runs/demo') (train one with `omg train`)"
                 )
             path_or_hub_id = DEFAULT_MODEL_DIR
+        if str(path_or_hub_id).endswith(".ckpt"):
+            from omg_core.official.cache import imported_checkpoint_dir
+
+            path_or_hub_id = imported_checkpoint_dir(path_or_hub_id, **dict(import_options or {}))
+        elif import_options:
+            raise ConfigError("import_options apply to an official .ckpt file only")
         model, normalizer, config = load_pretrained(path_or_hub_id, device=device)
         if normalizer is None:
             raise CheckpointError(
@@ -419,6 +457,7 @@ class OMG:
             seam_blend_frames=seam_blend_frames,
             ensemble_decay=ensemble_decay,
             clip_x0=clip_x0,
+            sampling_profile=sampling_profile,
         )
 
     # ------------------------------------------------------------------ properties
@@ -457,8 +496,13 @@ class OMG:
 
     @property
     def recommended_guidance(self) -> dict[str, float]:
-        """The scales the checkpoint was tuned for (``config.json: recommended_guidance``); {}: the paper's."""
-        return {} if self.config is None else dict(self.config.recommended_guidance)
+        """The scales the checkpoint was tuned for (``config.json: recommended_guidance``); {}: the paper's.
+
+        Empty under the official sampling profile, which uses the release's defaults.
+        """
+        if self.config is None or not self.profile.recommended_guidance:
+            return {}
+        return dict(self.config.recommended_guidance)
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -467,6 +511,7 @@ class OMG:
             "modalities": self.modalities,
             "trained_with_omg": None if self.config is None else self.config.omg_version,
             "recommended_guidance": self.recommended_guidance,
+            "sampling_profile": self.profile.name,
             "parameters": self.model.num_parameters(),
         }
 
@@ -554,6 +599,7 @@ class OMG:
         acceleration: AccelerationConfig | None,
         seam_blend_frames: int,
         clip_x0: bool,
+        initial_noise: Any = None,
     ) -> _Plan:
         begin = time.perf_counter()
         fps, horizon = self.fps, self.horizon
@@ -594,14 +640,22 @@ class OMG:
             self.default_guidance_scales(),
             known=self.modalities,
             recommended=self.recommended_guidance,
+            lone_modality_global=self.profile.lone_modality_global,
         )
+        shape = (1, horizon, self.model.config.feature_dim)
+        x_T = None if initial_noise is None else torch.as_tensor(initial_noise, dtype=torch.float32).reshape(shape)
         result = self.sampler(acceleration).sample(
             conditions,
             guidance=resolved,
             num_inference_steps=steps,
             generator=generator,
+            x_T=x_T,
+            scheduler=DDIMScheduler(timestep_spacing=self.profile.timestep_spacing),
             x0_projection=self._x0_projection if clip_x0 else None,
         )
+        if self.profile.discard_step_noise and x_T is None:
+            for _ in range(steps - 1):  # the release's sampler draws (and, at eta = 0, discards) one per step
+                torch.randn(shape, generator=generator)
         x0 = result.x0[0]  # [1,H,F] -> [H,F] normalized
         raw = self.normalizer.denormalize(x0).double().cpu()
         if seam_blend_frames:
@@ -637,6 +691,7 @@ class OMG:
         seam_blend_frames: int | None = None,
         ensemble_decay: float | None = None,
         clip_x0: bool | None = None,
+        initial_noise: Any = None,
     ) -> Iterator[StreamChunk]:
         """Online replanning: plan ``plan_seconds``, execute the first ``execute_seconds``, replan; yields chunks.
 
@@ -650,8 +705,11 @@ class OMG:
         seam_blend_frames: override the pipeline's ``seam_blend_frames`` (0: raw plans).
         ensemble_decay: override the pipeline's ``ensemble_decay`` (inf: the newest plan only).
         clip_x0: override the pipeline's ``clip_x0`` (data-range clipping of each step's x0).
+        initial_noise: (plans, H, F) starting noise x_T of each plan instead of drawing it from ``seed``
+            (e.g. to reproduce another implementation's sample exactly).
         """
         blend = self.seam_blend_frames if seam_blend_frames is None else _check_seam_blend(seam_blend_frames)
+        noise = _check_initial_noise(initial_noise, self.horizon, self.model.config.feature_dim)
         clip = self.clip_x0 if clip_x0 is None else _check_clip_x0(clip_x0, self.normalizer)
         decay = self.ensemble_decay if ensemble_decay is None else _check_ensemble_decay(ensemble_decay)
         timeline = Timeline.coerce(conditions)
@@ -694,6 +752,7 @@ class OMG:
             seam_blend_frames=blend,
             ensemble_decay=decay,
             clip_x0=clip,
+            initial_noise=noise,
         )
 
     def _stream_chunks(
@@ -713,6 +772,7 @@ class OMG:
         seam_blend_frames: int,
         ensemble_decay: float,
         clip_x0: bool,
+        initial_noise: np.ndarray | None = None,
     ) -> Iterator[StreamChunk]:
         fps = self.fps
         generator = torch.Generator().manual_seed(int(seed))
@@ -725,6 +785,8 @@ class OMG:
         frame, index = 0, 0
         plans: list[tuple[int, np.ndarray]] = []  # (start frame, planned qpos) of plans still covering what comes
         while total_frames is None or frame < total_frames:
+            if initial_noise is not None and index >= initial_noise.shape[0]:
+                raise ConfigError(f"initial_noise holds {initial_noise.shape[0]} plans' noise; plan {index} needs one more")
             plan = self._plan(
                 history_qpos,
                 timeline,
@@ -736,6 +798,7 @@ class OMG:
                 acceleration=acceleration,
                 seam_blend_frames=seam_blend_frames,
                 clip_x0=clip_x0,
+                initial_noise=None if initial_noise is None else initial_noise[index],
             )
             count = execute_frames if total_frames is None else min(execute_frames, total_frames - frame)
             plans = [(b, q) for b, q in plans if b + q.shape[0] > frame] + [(frame, plan.qpos[:plan_frames])]
@@ -786,6 +849,7 @@ class OMG:
         seam_blend_frames: int | None = None,
         ensemble_decay: float | None = None,
         clip_x0: bool | None = None,
+        initial_noise: Any = None,
         **modality_inputs: Any,
     ) -> GeneratedMotion:
         """Generate ``seconds`` of motion conditioned on ``modality_inputs`` (keyword = modality name).
@@ -800,6 +864,7 @@ class OMG:
         ensemble_decay: override the pipeline's ``ensemble_decay`` (plans overlap only with
             ``execute_seconds`` shorter than the horizon).
         clip_x0: override the pipeline's ``clip_x0`` (data-range clipping of each step's x0).
+        initial_noise: (plans, H, F) starting noise of each plan instead of drawing it from ``seed``.
         """
         inputs = {name: value for name, value in modality_inputs.items() if value is not None}
         self._check_modalities(list(inputs), "generate()")
@@ -833,6 +898,7 @@ class OMG:
                 seam_blend_frames=seam_blend_frames,
                 ensemble_decay=ensemble_decay,
                 clip_x0=clip_x0,
+                initial_noise=initial_noise,
             )
         )
         elapsed = time.perf_counter() - begin
@@ -856,6 +922,7 @@ class OMG:
             "seam_blend_frames": self.seam_blend_frames if seam_blend_frames is None else int(seam_blend_frames),
             "ensemble_decay": self.ensemble_decay if ensemble_decay is None else float(ensemble_decay),
             "clip_x0": self.clip_x0 if clip_x0 is None else bool(clip_x0),
+            "sampling_profile": self.profile.name,
             "plans": [
                 {
                     "start_frame": chunk.start_frame,
