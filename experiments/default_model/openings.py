@@ -57,6 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--opening-share", type=float, default=0.25, help="Share of samples that are openings.")
     parser.add_argument("--history-noise", type=float, default=0.3)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (1 is fastest on a busy 2-core host).")
+    parser.add_argument(
+        "--precision", choices=("bf16", "fp32"), default="bf16",
+        help="bf16 autocast is fast only where the CPU has bf16 matmuls (AMX / AVX-512 BF16); fp32 elsewhere.",
+    )
     args = parser.parse_args(argv)
 
     from torch.utils.data import Subset
@@ -85,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
             "validation.every": 500,
             "validation.max_batches": 8,
             "num_threads": args.threads,
+            "precision": args.precision,
         },
     )
     resume = (args.out / "checkpoints").is_dir()

@@ -1,4 +1,4 @@
-"""``omg export``: deployable artifacts of a checkpoint (``omg export onnx``)."""
+"""``omg export``: deployable artifacts of a checkpoint (``omg export onnx``, ``omg export official``)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from omg_core.cli.options import JsonOption
 
 export_app = typer.Typer(
     name="export",
-    help="Export a checkpoint for deployment (ONNX).",
+    help="Export a checkpoint for deployment (ONNX) or for the official OMG code (.ckpt).",
     no_args_is_help=True,
 )
 
@@ -47,3 +47,28 @@ def onnx(
     typer.echo(f"inputs: {', '.join(report.inputs)} -> {', '.join(report.outputs)}")
     if report.max_abs_diff is not None:
         typer.echo(f"ONNX Runtime vs PyTorch: max |Δ| = {report.max_abs_diff:.2e}")
+
+
+@export_app.command("official")
+def official(
+    model: Annotated[str, typer.Argument(help="Checkpoint directory (an imported official model, or one built like it).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The .ckpt file to write.")],
+    global_step: Annotated[int, typer.Option("--global-step", min=0, help="global_step recorded in the file.")] = 0,
+    json_output: JsonOption = False,
+) -> None:
+    """Write MODEL as an official OMG release checkpoint: its state dict and architecture contract.
+
+    The official code loads it strictly (configs/generation with the same exp, model.text_encoder as usual). It
+    holds no optimizer state: training continues from the weights, not from a resumable run.
+    """
+    from omg_core.model.pretrained import load_pretrained
+    from omg_core.official import export_official
+
+    denoiser, _, config = load_pretrained(model)
+    step = global_step or int((config.metadata.get("official") or {}).get("global_step") or 0)
+    path = export_official(denoiser, out, global_step=step)
+    report = {"path": str(path), "size_bytes": path.stat().st_size, "global_step": step, "modalities": denoiser.modality_names}
+    if json_output:
+        typer.echo(json.dumps(report, indent=2))
+        return
+    typer.echo(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB): modalities {', '.join(denoiser.modality_names)}")

@@ -34,6 +34,7 @@ COMMAND_MODULES: list[str] = [
     "omg_core.cli.generate",
     "omg_core.cli.bench",
     "omg_core.cli.export",
+    "omg_core.cli.official",
     "omg_core.cli.eval",
 ]
 
