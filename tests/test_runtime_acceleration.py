@@ -10,6 +10,7 @@ from pydantic import ValidationError
 from omg_core.diffusion import HISTORY_KEY, DDIMScheduler, Guidance, ddim_sample
 from omg_core.errors import ConfigError
 from omg_core.model import Condition
+from omg_core.model.config import MotionDiTConfig, official_backbone
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.runtime.acceleration import (
     AccelerationConfig,
@@ -42,10 +43,12 @@ def _perturbed(model: OMGDenoiser, seed: int = 7) -> OMGDenoiser:
     return model.eval()
 
 
-@pytest.fixture(scope="module")
-def model(plugin) -> OMGDenoiser:
+@pytest.fixture(scope="module", params=["tiny", "official"])
+def model(plugin, request) -> OMGDenoiser:
+    """Our tiny backbone, and the official release's denoiser at the same size (every row runs on both)."""
     torch.manual_seed(0)
-    return _perturbed(OMGDenoiser("tiny", ["constant", "tag"]))
+    backbone = "tiny" if request.param == "tiny" else MotionDiTConfig(**official_backbone(64, 2, 4, dropout=0.0))
+    return _perturbed(OMGDenoiser(backbone, ["constant", "tag"]))
 
 
 def _conditions(batch: int = 2, seed: int = 0) -> dict[str, Condition]:

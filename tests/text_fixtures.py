@@ -16,8 +16,11 @@ def g1_moves_captions(g1_moves_dir: Path) -> list[str]:
     return [caption for clip in clips.values() for caption in clip["captions"]]
 
 
-def build_tiny_t5(directory: Path, captions: list[str]) -> Path:
-    """Save a tiny T5 encoder and a T5-style Unigram tokenizer (trained on ``captions``) like a hub snapshot."""
+def build_tiny_t5(directory: Path, captions: list[str], width: int = TINY_WIDTH) -> Path:
+    """Save a tiny T5 encoder and a T5-style Unigram tokenizer (trained on ``captions``) like a hub snapshot.
+
+    ``width``: its d_model (768 stands in for t5-base's token width, as official checkpoints need).
+    """
     from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
     from transformers import PreTrainedTokenizerFast, T5Config, T5EncoderModel
 
@@ -38,7 +41,7 @@ def build_tiny_t5(directory: Path, captions: list[str]) -> Path:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         config = T5Config(
-            vocab_size=len(tokenizer), d_model=TINY_WIDTH, d_kv=8, d_ff=64, num_layers=2, num_heads=4,
+            vocab_size=len(tokenizer), d_model=width, d_kv=8, d_ff=64, num_layers=2, num_heads=4,
             pad_token_id=0, eos_token_id=EOS_ID, decoder_start_token_id=0,
         )
         T5EncoderModel(config).save_pretrained(directory)

@@ -15,7 +15,7 @@ def register(app: typer.Typer) -> None:
 
 
 def bench(
-    preset: Annotated[str, typer.Option("--preset", help="Backbone preset (tiny, S, B, L, XL); random init.")] = "B",
+    preset: Annotated[str, typer.Option("--preset", help="Backbone preset (tiny, S, B, L, XL, official-50m ... official-1b); random init.")] = "B",
     steps: Annotated[int, typer.Option("--steps", min=1, max=1000, help="DDIM steps per chunk.")] = 50,
     batch: Annotated[int, typer.Option("--batch", min=1, help="Chunks sampled together.")] = 1,
     repeats: Annotated[int, typer.Option("--repeats", min=1, help="Timed runs per row (the median is shown).")] = 3,

@@ -207,7 +207,7 @@ def generate(
             "--seam-blend",
             min=0,
             help="Frames over which each plan's jump away from the motion it continues fades out "
-            "(0: raw plans; default: the pipeline's, 8).",
+            "(0: raw plans; default: the sampling profile's: 8 for omg, 0 for official).",
         ),
     ] = None,
     ensemble_decay: Annotated[
@@ -216,7 +216,8 @@ def generate(
             "--ensemble-decay",
             min=0.0,
             help="With --execute-seconds shorter than a plan: each executed frame averages the plans covering it, "
-            "weighted exp(-decay x replans ago) (inf: the newest plan only; default: the pipeline's, 0.5).",
+            "weighted exp(-decay x replans ago) (inf: the newest plan only; default: the profile's: 0.5 for omg, "
+            "inf for official).",
         ),
     ] = None,
     clip_x0: Annotated[
@@ -225,6 +226,14 @@ def generate(
             "--clip-x0/--no-clip-x0",
             help="Keep every denoising step's x0 prediction inside the training data's per-channel range, the "
             "root rotation a rotation (default: on when the checkpoint's normalizer records that range).",
+        ),
+    ] = None,
+    sampling_profile: Annotated[
+        str | None,
+        typer.Option(
+            "--sampling-profile",
+            help="omg (our DDIM spacing, clip_x0, seam blending, plan ensembling, recommended guidance) or official "
+            "(the release's sampler and guidance defaults, none of our extras); default: the checkpoint's.",
         ),
     ] = None,
     device: Annotated[str, typer.Option("--device", help="torch device (cpu, cuda, cuda:1).")] = "cpu",
@@ -281,7 +290,9 @@ def generate(
         precision="bf16" if bf16 else "fp32",
         dit_cache=None if dit_cache is None else DiTCacheConfig(threshold=dit_cache),
     )
-    pipe = OMG.from_pretrained(model, device=device, acceleration=acceleration, robot=robot, onnx=onnx)
+    pipe = OMG.from_pretrained(
+        model, device=device, acceleration=acceleration, robot=robot, onnx=onnx, sampling_profile=sampling_profile
+    )
     history_qpos = None
     if history is not None:
         history_qpos = load_motion(history, fps=pipe.fps).qpos[-pipe.history_len :]

@@ -510,9 +510,14 @@ class OnnxDenoiser:
             if not cache.should_compute(backbone.cache_signal(h, prepared.film)):
                 return backbone.output_head(cache.reuse(h), prepared.last_history_frame).float()
         tensors = {"x_t": x_t, "t": t.to(torch.int64), **_prepared_inputs(prepared)}
+        chunks = {"film": 2, "adaln": 6}
         for name in ("film", "adaln"):
             if name in self.input_names and name not in tensors:
-                raise ExportError(f"{self.path}: the graph needs {name!r}, the prepared context has none")
+                # No frame modality in this plan (e.g. text only with a model that also has audio): all-zero
+                # params are the exact identity of both modulations.
+                cfg = self.config
+                shape = (x_t.shape[0], cfg.num_layers, x_t.shape[1], chunks[name] * cfg.hidden_dim)
+                tensors[name] = torch.zeros(shape, dtype=torch.float32)
             if name in tensors and name not in self.input_names:
                 raise ExportError(f"{self.path}: the prepared context has {name!r}, the graph takes none")
         feeds = {}

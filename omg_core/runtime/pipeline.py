@@ -154,6 +154,10 @@ def _check_initial_noise(noise: Any, horizon: int, feature_dim: int) -> np.ndarr
     return array
 
 
+def _json_decay(decay: float) -> float | str:
+    return decay if math.isfinite(decay) else "inf"
+
+
 def _check_seam_blend(frames: Any) -> int:
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
         raise ConfigError(f"seam_blend_frames must be an int >= 0 (0: no blending), got {frames!r}")
@@ -920,7 +924,8 @@ class OMG:
             "closed_loop": bool(closed_loop),
             "acceleration": self.sampler(acc).describe(),
             "seam_blend_frames": self.seam_blend_frames if seam_blend_frames is None else int(seam_blend_frames),
-            "ensemble_decay": self.ensemble_decay if ensemble_decay is None else float(ensemble_decay),
+            # JSON has no infinity: "inf" (the newest plan only) is written as the string.
+            "ensemble_decay": _json_decay(self.ensemble_decay if ensemble_decay is None else float(ensemble_decay)),
             "clip_x0": self.clip_x0 if clip_x0 is None else bool(clip_x0),
             "sampling_profile": self.profile.name,
             "plans": [

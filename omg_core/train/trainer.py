@@ -351,6 +351,7 @@ class Trainer:
         self.device = self.ctx.device
         self._console = console
         self._finetune_info: dict[str, Any] = {}
+        self._sampling_profile = "omg"  # a fine-tuned model samples the way its base did
         try:
             self._setup(train_dataset, val_dataset, model, normalizer, collate_fn)
         except BaseException:
@@ -390,6 +391,7 @@ class Trainer:
                 freeze_backbone=config.finetune.freeze_backbone,
             )
             model = setup.model
+            self._sampling_profile = setup.base_config.sampling_profile
             default_normalizer = setup.normalizer if setup.normalizer is not None else data_normalizer
             self._finetune_info = {
                 "base": setup.base_path,
@@ -766,7 +768,14 @@ class Trainer:
         target = self.run_dir / FINAL_DIR
         context = self.ema.applied(self.model) if self.ema is not None else contextlib.nullcontext()
         with context:
-            save_pretrained(self.model, target, normalizer=self.normalizer, fps=self.fps, metadata=metadata)
+            save_pretrained(
+                self.model,
+                target,
+                normalizer=self.normalizer,
+                fps=self.fps,
+                metadata=metadata,
+                sampling_profile=self._sampling_profile,
+            )
         _link_export(self.run_dir, target)
         return target
 
@@ -910,6 +919,8 @@ class Trainer:
     def _finetune_identity(self, batch: dict[str, Any]) -> None:
         """Record how much adding the modality changed the loaded model's output before any update (0 for zero-init)."""
         name = self._finetune_info["modality"]
+        was_training = self.model.training
+        self.model.eval()  # without dropout (the official models train with 0.1): compare the deterministic outputs
         with torch.no_grad():
             conditions, future = self._conditions(batch)
             total, rows = self._rows(0, future.shape[0])
@@ -917,6 +928,7 @@ class Trainer:
             x_t = self.diffusion.add_noise(future, noise, timesteps)
             without = {key: value for key, value in conditions.items() if key != name}
             difference = (self.model(x_t, timesteps, conditions) - self.model(x_t, timesteps, without)).abs().max()
+        self.model.train(was_training)
         value = float(self.ctx.all_reduce_max(difference.reshape(1))[0])  # [] -> [1]
         self._finetune_info["step0_max_abs_change"] = value
         self.metrics.write({"type": "finetune", "step": 0, "modality": name, "step0_max_abs_change": value})

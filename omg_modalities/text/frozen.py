@@ -64,7 +64,7 @@ def _offline() -> bool:
     )
 
 
-def _looks_like_path(encoder: str) -> bool:
+def looks_like_path(encoder: str) -> bool:
     # Hub ids are "name" or "owner/name"; anything else with separators is meant as a directory.
     return (
         os.path.isabs(encoder)
@@ -119,7 +119,7 @@ def resolve_encoder_source(encoder: str) -> str:
             f"text encoder {encoder!r}: {path} is a file; expected a directory holding config.json, the weights "
             "and the tokenizer files (as written by save_pretrained)"
         )
-    if _looks_like_path(encoder):
+    if looks_like_path(encoder):
         raise TextEncoderError(f"text encoder {encoder!r}: no such directory ({path.resolve()})")
     return encoder
 

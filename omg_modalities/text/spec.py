@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -12,7 +13,7 @@ from omg_core.model.adapters import ContextProjector
 from omg_core.model.conditioning import Condition
 from omg_core.plugins import ConditionError, ModalitySpec, OfficialKeys
 from omg_modalities.text.config import TextConfig
-from omg_modalities.text.frozen import load_tokenizer
+from omg_modalities.text.frozen import looks_like_path, load_tokenizer
 from omg_modalities.text.modeling import ATTENTION_MASK_KEY, TextEncoder
 
 __all__ = ["TextSpec"]
@@ -115,8 +116,17 @@ class TextSpec(ModalitySpec):
     def official_config(self, shapes: dict[str, tuple[int, ...]], options: dict[str, str]) -> TextConfig:
         # The release: FrozenT5TextEncoder(t5-base, max_length 50), text_mask_prob 0.3, cfg_scale 2.5, and its
         # guidance null branch encodes the empty prompt (one EOS token) rather than masking every token.
+        encoder = options.get("text-encoder", OFFICIAL_TEXT_ENCODER)
+        if looks_like_path(encoder):
+            local = Path(encoder).expanduser()
+            if not (local / "config.json").is_file():
+                raise ConditionError(
+                    f"--text-encoder {encoder}: not a model directory (no config.json); give the local t5-base "
+                    "(encoder weights + tokenizer) the release's configs call t5-base-local"
+                )
+            encoder = str(local.resolve())
         return TextConfig(
-            encoder=options.get("text-encoder", OFFICIAL_TEXT_ENCODER),
+            encoder=encoder,
             embed_dim=int(shapes["denoiser.text_proj.weight"][1]),
             max_length=50,
             dropout=0.3,
