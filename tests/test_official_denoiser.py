@@ -152,3 +152,28 @@ def test_export_round_trip_is_exact(imported, official_dir: Path, tmp_path: Path
     assert written["omg_model_architecture"] == original["omg_model_architecture"]
     with np.load(official_dir / "checkpoint_tiny_film" / "state_dict.npz", allow_pickle=False) as plain:
         assert set(plain.files) == set(written["state_dict"])
+
+
+def test_a_t5_trained_checkpoints_frozen_encoder_keys_are_dropped(official_dir: Path, g1_models_dir: Path, tmp_path: Path, imported) -> None:
+    """A real T5-trained checkpoint also holds the frozen t5-base as text_encoder.* (100 keys): dropped on purpose.
+
+    The text plugin loads the same t5-base from --text-encoder (the release never trains it: requires_grad off), so
+    copying 134 M frozen values into our checkpoint would only duplicate it. The tensors here are zero-stride views
+    of one zero (their names and shapes are the release's; their storage is a single value).
+    """
+    folder = official_dir / "checkpoint_tiny_film"
+    listed = json.loads((folder / "t5_base_text_encoder_keys.json").read_text())["keys"]
+    checkpoint = torch.load(folder / "sstep=000010.ckpt", map_location="cpu", weights_only=True)
+    for key, shape in listed.items():
+        checkpoint["state_dict"][key] = torch.zeros(()).expand(shape)
+    path = tmp_path / "with_t5.ckpt"
+    torch.save(checkpoint, path)
+    stats = g1_models_dir / "stats" / "g1_125d_stats.json"
+    result = import_official(path, stats=stats, num_heads=4)
+    assert result.report["dropped_frozen_encoder_tensors"] == len(listed) == 100
+    for (key, a), b in zip(result.model.state_dict().items(), imported.model.state_dict().values()):
+        assert torch.equal(a, b), key
+    checkpoint["state_dict"]["denoiser.surprise.weight"] = torch.zeros(2)
+    torch.save(checkpoint, path)
+    with pytest.raises(Exception, match=r"unexpected denoiser\.surprise\.weight \[2\]"):
+        import_official(path, stats=stats, num_heads=4)

@@ -141,3 +141,42 @@ def test_export_back_loads_strictly_as_the_release_names_it(imported_dir: Path, 
     assert list(written["state_dict"]) == list(original["state_dict"])
     assert all(torch.equal(written["state_dict"][k], v) for k, v in original["state_dict"].items())
     assert written["omg_model_architecture"] == original["omg_model_architecture"] and written["global_step"] == 10
+
+
+@pytest.mark.skipif(not onnx_available()[0], reason="needs the onnx extra (onnx, onnxruntime, onnxscript)")
+def test_onnx_in_the_official_abi_reproduces_the_official_denoiser(imported_dir: Path, tmp_path: Path, official_dir: Path, capsys) -> None:
+    """--abi official: the release's step inputs and metadata; on the fixture's inputs its output is the official one."""
+    import onnxruntime as ort
+
+    path = tmp_path / "step.onnx"
+    assert main(["export", "onnx", "--model", str(imported_dir), "--out", str(path), "--abi", "official", "--batch-size", "3", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["tensorrt_blocked_ops"] == [] and report["max_abs_diff_vs_torch"] < 1e-4
+    metadata = json.loads(Path(str(path) + ".meta.json").read_text())
+    import onnx
+
+    embedded = {p.key: p.value for p in onnx.load(path).metadata_props}
+    assert json.loads(embedded["omg_export_metadata"]) == metadata
+    assert metadata["format"] == "omg.denoiser_step" and metadata["use_audio"] and metadata["use_human_motion"]
+    assert metadata["sample_timestep_map"][:3] == [0, 20, 41] and metadata["text_dim"] == 768
+    folder = official_dir / "denoiser_tiny_film"
+    spec = json.loads((folder / "denoiser_forward.json").read_text())
+    with np.load(folder / "denoiser_forward.npz", allow_pickle=False) as data:
+        a = {key: data[key] for key in data.files}
+    inputs, case = spec["inputs"], spec["cases"]["no_valid_mask"]
+    conditions = case["conditions"]
+    feeds = {
+        "x": a[inputs["x"]],
+        "timesteps": np.repeat(a[case["timesteps"]][:, None], 60, axis=1),
+        "valid_mask": np.ones((3, 60), dtype=bool),
+        "history_features": a[inputs["history_features"]],
+        "text_context": a[conditions["text_context"]],
+        "text_mask": a[conditions["text_mask"]],
+        "audio_features": a[inputs["audio_features"]],
+        "audio_mask": a[conditions["audio_mask"]],
+        "human_motion": a[inputs["human_motion"]],
+        "human_motion_mask": a[conditions["human_motion_mask"]],
+    }
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    pred = session.run(["pred"], {name: feeds[name] for name in report["inputs"]})[0]
+    assert np.abs(pred - a[case["output"]]).max() <= 1e-4

@@ -29,15 +29,51 @@ def onnx(
     verify: Annotated[
         bool, typer.Option("--verify/--no-verify", help="Run the file in ONNX Runtime and compare with PyTorch.")
     ] = True,
+    abi: Annotated[
+        str,
+        typer.Option(
+            "--abi",
+            help="omg: our step on a cached context (dynamic batch, used by omg's ONNX Runtime backend). official: "
+            "the official release's step graph and omg_export_metadata (+ .onnx.meta.json), for its TensorRT "
+            "planner; official-architecture models only.",
+        ),
+    ] = "omg",
+    batch_size: Annotated[
+        int, typer.Option("--batch-size", min=1, help="With --abi official: the graph's fixed batch (the release's: 2).")
+    ] = 2,
     json_output: JsonOption = False,
 ) -> None:
-    """Export MODEL's denoising step (on cached context K/V) to OUT with its metadata and normalizer stats.
+    """Export MODEL's denoising step to OUT with its metadata and normalizer stats.
 
-    The graph takes x_t, t, the per-layer cross-attention keys/values, the attention bias, the anchor frame and
-    the frame modulations, and returns x0_hat; batch and token count are dynamic. Needs the onnx extra.
+    --abi omg (default): the graph takes x_t, t, the per-layer cross-attention keys/values, the attention bias, the
+    anchor frame and the frame modulations, and returns x0_hat; batch and token count are dynamic. --abi official:
+    the release's inputs (x, timesteps, valid_mask, history_features, text_context, ...) and output pred. Needs the
+    onnx extra.
     """
+    from omg_core.errors import ConfigError
     from omg_core.runtime.export import export_pretrained_onnx
 
+    if abi == "official":
+        from omg_core.model.pretrained import load_pretrained
+        from omg_core.official.onnx import export_official_onnx
+
+        denoiser, normalizer, config = load_pretrained(model)
+        if normalizer is None:
+            raise ConfigError(f"{model}: no normalizer.safetensors; the official graph normalizes the history itself")
+        stats = (config.metadata.get("official") or {}).get("stats")
+        official = export_official_onnx(
+            denoiser, normalizer, out, opset=opset or 18, batch_size=batch_size, source=stats, verify=verify
+        )
+        if json_output:
+            typer.echo(json.dumps(official, indent=2))
+            return
+        typer.echo(f"wrote {official['path']} and {official['metadata']} ({official['size_bytes'] / 2**20:.1f} MiB)")
+        typer.echo(f"inputs: {', '.join(official['inputs'])} -> pred")
+        if "max_abs_diff_vs_torch" in official:
+            typer.echo(f"ONNX Runtime vs PyTorch: max |Δ| = {official['max_abs_diff_vs_torch']:.2e}")
+        return
+    if abi != "omg":
+        raise ConfigError(f"--abi must be omg or official, got {abi!r}")
     report = export_pretrained_onnx(model, out, opset=opset, verify=verify)
     if json_output:
         typer.echo(json.dumps(report.to_dict(), indent=2))

@@ -133,6 +133,8 @@ class OfficialKeys:
     absent_keys: tuple[str, ...] = ()
     options: tuple[tuple[str, str], ...] = ()
     frozen: tuple[str, ...] = ()
+    onnx_inputs: tuple[str, str] | None = None
+    onnx_stage: Literal["module", "adapter"] = "module"
 
     def expand(self, num_layers: int) -> list[tuple[str, str]]:
         """``keys`` with ``{layer}`` expanded over the blocks, in order."""
@@ -354,6 +356,11 @@ class ModalitySpec(ABC):
         options named in :attr:`OfficialKeys.options` that the user gave.
         """
         raise PluginError(f"modality {self.name!r} has no official counterpart")
+
+    def official_onnx_metadata(self, config: ModalityConfig | None) -> dict[str, Any]:
+        """This modality's fields of the release's ONNX metadata (``omg_export_metadata``); ``config`` None: the
+        model has no such modality. Default: none."""
+        return {}
 
     def build_module(self, config: ModalityConfig, hidden_dim: int, num_layers: int) -> ModalityModule:
         """Encoder and adapter in one module, applied the way the backbone expects (see :class:`ModalityModule`)."""

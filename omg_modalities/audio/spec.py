@@ -274,8 +274,12 @@ class AudioSpec(ModalitySpec):
                 ),
             ),
             detect="audio_embedder.1.weight",
+            onnx_inputs=("audio_features", "audio_mask"),
             absent_keys=tuple(f"denoiser.layers.{{layer}}.audio_film.{i}.{p}" for i in (0, 1) for p in ("weight", "bias")),
         )
+
+    def official_onnx_metadata(self, config: AudioConfig | None) -> dict[str, Any]:
+        return {"use_audio": config is not None, "audio_dim": FEATURE_DIM if config is not None else 0}
 
     def official_config(self, shapes: dict[str, tuple[int, ...]], options: dict[str, str]) -> AudioConfig:
         # The release: audio_mask_prob 0.1, and a per-modality guidance default of 1.0.

@@ -122,10 +122,14 @@ class HumanRefSpec(ModalitySpec):
                 ),
             ),
             detect="human_motion_embedder.1.weight",
+            onnx_inputs=("human_motion", "human_motion_mask"),
             absent_keys=tuple(
                 f"denoiser.layers.{{layer}}.human_motion_film.{i}.{p}" for i in (0, 1) for p in ("weight", "bias")
             ),
         )
+
+    def official_onnx_metadata(self, config: HumanRefConfig | None) -> dict[str, Any]:
+        return {"use_human_motion": config is not None, "human_motion_dim": FEATURE_DIM if config is not None else 0}
 
     def official_config(self, shapes: dict[str, tuple[int, ...]], options: dict[str, str]) -> HumanRefConfig:
         # The release: human_motion_mask_prob 0.5, and a per-modality guidance default of 1.0.

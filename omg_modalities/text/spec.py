@@ -111,7 +111,14 @@ class TextSpec(ModalitySpec):
             # The release stores its frozen T5 (never trained: requires_grad off) as text_encoder.*; the same
             # t5-base is loaded from --text-encoder instead, so those 100 tensors are not copied.
             frozen=("text_encoder.",),
+            onnx_inputs=("text_context", "text_mask"),
+            onnx_stage="adapter",
         )
+
+    def official_onnx_metadata(self, config: TextConfig | None) -> dict[str, Any]:
+        if config is None:
+            return {}
+        return {"text_dim": config.embed_dim, "text_max_length": config.max_length, "text_encoder_model": config.encoder}
 
     def official_config(self, shapes: dict[str, tuple[int, ...]], options: dict[str, str]) -> TextConfig:
         # The release: FrozenT5TextEncoder(t5-base, max_length 50), text_mask_prob 0.3, cfg_scale 2.5, and its
