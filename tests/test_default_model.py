@@ -42,7 +42,8 @@ def test_the_model_card_states_data_license_training_and_metrics():
                    "all-MiniLM-L6-v2", "repeat", "MPJPE", "Jerk"):
         assert needle in card, needle
     raw = json.loads((DEFAULT_MODEL_DIR / "config.json").read_text())
-    assert raw["metadata"]["training"]["steps"] >= 1000
+    training = raw["metadata"]["training"]
+    assert training.get("total_steps", training["steps"]) >= 1000  # with the stages it was carried over from
 
 
 def test_from_pretrained_without_a_path_generates_upright_finite_motion():

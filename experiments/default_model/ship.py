@@ -109,6 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     metadata["training"] = {**metadata.get("training", {}), **_training_record(args.run)}
     if args.base_run is not None:
         metadata["training"]["base"] = _training_record(args.base_run)
+    lineage = _lineage(args.run)
+    if lineage:
+        metadata["training"]["lineage"] = lineage
+    metadata["training"]["total_steps"] = metadata["training"]["steps"] + sum(
+        stage.get("steps", 0) + (stage.get("base") or {}).get("steps", 0) for stage in lineage
+    )
     metadata["data"] = {
         "dataset": "g1-moves (experientialtech/g1-moves), CC-BY-4.0: 52 clips at 30 FPS",
         "split": "clip-level: sha256('0:<clip>') < 0.1 -> held out (val)",
@@ -140,6 +146,18 @@ def main(argv: list[str] | None = None) -> int:
     shutil.rmtree(backup, ignore_errors=True)
     print(json.dumps({"dest": str(args.dest), "size_mb": round(size_mb, 2)}))
     return 0
+
+
+def _lineage(run: Path) -> list[dict[str, Any]]:
+    """The training of the model RUN was fine-tuned from when it was carried over (migrate_codec.py)."""
+    config = json.loads((run / "train_config.json").read_text())
+    base = (config.get("finetune") or {}).get("base")
+    if not base or not (Path(base) / "config.json").is_file():
+        return []
+    migrated = json.loads((Path(base) / "config.json").read_text()).get("metadata", {}).get("migrated_from")
+    if not migrated:
+        return []
+    return [{"stage": "omg 0.1 default model, migrated to the official codec by migrate_codec.py", **(migrated.get("training") or {})}]
 
 
 def _held_out_clips(run: Path) -> list[str]:
