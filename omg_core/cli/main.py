@@ -1,19 +1,26 @@
 """The ``omg`` command line: one typer app, one module per command group.
 
 Command-group modules are imported lazily by name so a broken optional
-dependency in one group cannot take the whole CLI down; known user errors
-(:class:`omg_core.errors.OMGError`) become one-line messages.
+dependency in one group cannot take the whole CLI down.
+
+Exit status: 0 success; 2 a user error (:class:`omg_core.errors.OMGError`,
+a usage error, a full disk), shown as one line ``error: ...`` with no
+traceback; 130 interrupted (Ctrl-C, SIGINT, or a KeyboardInterrupt raised
+anywhere, plugins included); 1 an internal error (a bug), also one line.
+``OMG_DEBUG=1`` adds the traceback to any of them.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+import traceback
 
 import typer
 
 from omg_core._version import __version__
-from omg_core.errors import OMGError
+from omg_core.errors import OMGError, disk_full
 
 app = typer.Typer(
     name="omg",
@@ -49,8 +56,18 @@ def _root(
     version: bool = typer.Option(
         False, "--version", callback=_version_callback, is_eager=True, help="Print the omg version and exit."
     ),
+    allow_download: bool = typer.Option(
+        False,
+        "--allow-download",
+        help="Let hub ids (a --model, a text encoder named in a config) be fetched from the Hugging Face hub; "
+        "without it only local directories and the local HF cache are used (same as OMG_ALLOW_DOWNLOAD=1).",
+    ),
 ) -> None:
     """OMG: omni-modal humanoid motion generation for the Unitree G1."""
+    if allow_download:
+        from omg_core.hub import ALLOW_DOWNLOAD_ENV
+
+        os.environ[ALLOW_DOWNLOAD_ENV] = "1"
 
 
 def _register_commands() -> None:
@@ -67,24 +84,60 @@ def _register_commands() -> None:
 _register_commands()
 
 
+DEBUG_ENV = "OMG_DEBUG"
+EXIT_USER_ERROR, EXIT_INTERNAL_ERROR, EXIT_INTERRUPTED = 2, 1, 130
+
+
+def _debug() -> bool:
+    return os.environ.get(DEBUG_ENV, "").strip().lower() in {"1", "true", "yes", "on"}
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split()) or "(no message)"
+
+
+def _report(message: str, exc: BaseException) -> None:
+    if _debug():
+        traceback.print_exception(type(exc), exc, exc.__traceback__, file=sys.stderr)
+    typer.secho(message, fg=typer.colors.RED, err=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         # standalone_mode=False: click returns typer.Exit's code instead of calling sys.exit.
         result = app(args=argv, standalone_mode=False)
     except OMGError as exc:
-        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-        return 2
+        _report(f"error: {_one_line(exc)}", exc)
+        return EXIT_USER_ERROR
     except typer.Exit as exc:
         return exc.exit_code
-    except typer.Abort:
+    except typer.Abort:  # click turns Ctrl-C during a prompt into Abort
         typer.secho("aborted", err=True)
-        return 1
+        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:
+        _report(
+            "interrupted: stopped before finishing; files omg writes are replaced atomically, so nothing is "
+            "half-written (rerun the command to finish; train and data build resume)",
+            exc,
+        )
+        return EXIT_INTERRUPTED
     except Exception as exc:
         # Usage errors (typer bundles its own click in recent versions, so match by shape).
         if callable(getattr(exc, "show", None)) and isinstance(getattr(exc, "exit_code", None), int):
             exc.show()
             return exc.exit_code
-        raise
+        full = disk_full(exc, getattr(exc, "filename", None) or "a file")
+        if full is not None:
+            _report(f"error: {_one_line(full)}", exc)
+            return EXIT_USER_ERROR
+        if _debug():
+            raise
+        _report(
+            f"error: internal error ({type(exc).__name__}: {_one_line(exc)}); this is a bug in omg or in a plugin. "
+            f"Rerun with {DEBUG_ENV}=1 for the traceback and report it",
+            exc,
+        )
+        return EXIT_INTERNAL_ERROR
     return result if isinstance(result, int) else 0
 
 

@@ -26,7 +26,6 @@ its clip, with the reason in the build report.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +34,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from omg_core.integrity import file_sha256  # re-exported: one hashing helper
 from omg_core.data.errors import ClipRejected, SourceError
 from omg_core.data.records import AUDIO_DIM, HUMAN_DIM, AudioRef, TextSpan
 from omg_core.data.validate import check_frame_array
@@ -54,13 +54,6 @@ __all__ = [
 SIDECAR_SUFFIX = ".sidecar.json"
 
 
-def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
-    """Hex SHA-256 of a file's bytes, read in 4 MiB blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while block := handle.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 # --------------------------------------------------------------------------- captions table

@@ -7,30 +7,34 @@ Layout (no pickle anywhere)::
     normalizer.safetensors        feature mean/std (optional but written by every trainer)
     modalities/<name>.safetensors one file per plugin: its encoder + adapter (ModalityModule state)
 
+    SHA256SUMS                    content hash of every file above (``sha256sum -c`` format)
+
 Writes are atomic: everything goes to a temporary sibling directory that
 replaces the target in one rename, so an interrupted save never leaves a
-half-written checkpoint under the target name. Loading validates the config
-against the registry and every tensor's name and shape against the model the
-config describes, and reports all mismatches at once.
+half-written checkpoint under the target name; the same model gives the same
+bytes. Loading checks ``SHA256SUMS`` (when present: directories from before
+it load as they did), validates the config strictly against the registry and
+every tensor's name and shape against the model the config describes, and
+reports all mismatches at once. A hub id is resolved offline unless downloads
+are allowed (:mod:`omg_core.hub`).
 """
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from torch import nn
 
 from omg_core._version import __version__
 from omg_core.errors import CheckpointError, OMGError
+from omg_core.fileio import save_safetensors, staged_directory, write_text_atomic
+from omg_core.integrity import write_checksums
 from omg_core.model.config import PRESETS, MotionDiTConfig
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.normalizer import Normalizer
@@ -125,36 +129,21 @@ def save_pretrained(
         metadata=metadata or {},
         recommended_guidance=recommended_guidance or {},
     )
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
-    try:
-        (staging / CONFIG_NAME).write_text(config.model_dump_json(indent=2) + "\n")
-        save_file(_state_for_saving(model.backbone), staging / MODEL_WEIGHTS_NAME, metadata={"omg_version": __version__})
+    with staged_directory(target, is_ours=is_checkpoint_dir) as staging:
+        write_text_atomic(staging / CONFIG_NAME, config.model_dump_json(indent=2) + "\n")
+        save_safetensors(_state_for_saving(model.backbone), staging / MODEL_WEIGHTS_NAME, {"omg_version": __version__})
         if normalizer is not None:
             normalizer.save(staging / NORMALIZER_NAME)
         (staging / MODALITY_DIR).mkdir()
         for name, module in model.modality_modules.items():
-            save_file(_state_for_saving(module), staging / MODALITY_DIR / f"{name}.safetensors")
-        _replace_directory(staging, target)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+            save_safetensors(_state_for_saving(module), staging / MODALITY_DIR / f"{name}.safetensors")
+        write_checksums(staging)
     return target
 
 
-def _replace_directory(staging: Path, target: Path) -> None:
-    """Move ``staging`` to ``target``; an existing target is swapped out, then removed."""
-    if target.exists():
-        if not (target / CONFIG_NAME).exists() and any(target.iterdir()):
-            raise CheckpointError(
-                f"{target}: exists and is not an omg checkpoint directory (no {CONFIG_NAME}); refusing to replace it"
-            )
-        retired = target.with_name(f".{target.name}.old-{os.getpid()}")
-        os.replace(target, retired)
-        os.replace(staging, target)
-        shutil.rmtree(retired, ignore_errors=True)
-    else:
-        os.replace(staging, target)
+def is_checkpoint_dir(path: Path) -> bool:
+    """Does ``path`` carry a checkpoint's marker (``config.json``)? Only such a directory is replaced by a save."""
+    return (path / CONFIG_NAME).is_file()
 
 
 def resolve_checkpoint_dir(path_or_id: str | os.PathLike) -> Path:
@@ -171,38 +160,52 @@ def resolve_checkpoint_dir(path_or_id: str | os.PathLike) -> Path:
     looks_like_repo_id = text.count("/") == 1 and not text.startswith((".", "/", "~"))
     if not looks_like_repo_id:
         raise CheckpointError(f"{text}: no such checkpoint directory")
+    from omg_core.hub import hub_kwargs, offline_hint
+
     try:
         from huggingface_hub import snapshot_download
 
-        offline = os.environ.get("HF_HUB_OFFLINE", "").lower() in {"1", "true", "yes", "on"}
-        return Path(snapshot_download(repo_id=text, local_files_only=offline))
+        return Path(snapshot_download(repo_id=text, **hub_kwargs()))
     except Exception as exc:  # network, auth, unknown repo, offline cache miss
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else "no details"
         raise CheckpointError(
-            f"{text}: not a local directory, and fetching it as a Hugging Face hub repo failed "
-            f"({type(exc).__name__}: {exc})"
+            f"{text}: not a local directory, and as a Hugging Face hub repo it cannot be loaded {offline_hint()} "
+            f"[{type(exc).__name__}: {reason}]"
         ) from exc
 
 
 def read_checkpoint_config(directory: Path) -> CheckpointConfig:
+    """``directory/config.json``, validated strictly (bounded read; any damage is a :class:`CheckpointError`)."""
+    from omg_core.errors import ConfigError
+    from omg_core.limits import read_json
+
     config_path = directory / CONFIG_NAME
     if not config_path.is_file():
         raise CheckpointError(f"{directory}: missing {CONFIG_NAME} (not an omg checkpoint, or a partial save)")
     try:
-        raw = json.loads(config_path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{config_path}: unreadable JSON ({exc})") from exc
-    if isinstance(raw, dict) and raw.get("format_version", FORMAT_VERSION) > FORMAT_VERSION:
+        raw = read_json(config_path, "an omg checkpoint config")
+    except ConfigError as exc:
+        raise CheckpointError(str(exc)) from None
+    except OMGError as exc:  # too large, not a regular file
+        raise CheckpointError(f"{config_path}: {exc}") from None
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"{config_path}: expected a JSON object, got {type(raw).__name__}")
+    version = raw.get("format_version", FORMAT_VERSION)
+    if isinstance(version, int) and not isinstance(version, bool) and version > FORMAT_VERSION:
         raise CheckpointError(
             f"{config_path}: format_version {raw['format_version']} is newer than this omg ({__version__}) "
             f"supports ({FORMAT_VERSION}); upgrade omg"
         )
+    import json
+
     try:
-        return CheckpointConfig.model_validate(raw)
+        # strict: JSON types must match the fields ("30" is not a frame rate); JSON arrays still fill tuples
+        return CheckpointConfig.model_validate_json(json.dumps(raw), strict=True)
     except ValidationError as exc:
         problems = "; ".join(
             f"{'.'.join(str(p) for p in err['loc']) or '(root)'}: {err['msg']}" for err in exc.errors()
         )
-        raise CheckpointError(f"{config_path}: invalid checkpoint config: {problems}") from exc
+        raise CheckpointError(f"{config_path}: invalid checkpoint config: {problems}") from None
     except OMGError as exc:  # e.g. a modality whose plugin is not installed
         raise CheckpointError(f"{config_path}: {exc}") from exc
 
@@ -243,7 +246,12 @@ def load_pretrained(
     path_or_id: str | os.PathLike, *, device: torch.device | str = "cpu"
 ) -> tuple[OMGDenoiser, Normalizer | None, CheckpointConfig]:
     """Load a checkpoint directory (or hub id): the model in eval mode, its normalizer, its config."""
+    from omg_core.devices import parse_device
+    from omg_core.integrity import verify_checksums
+
+    device = parse_device(device)
     directory = resolve_checkpoint_dir(path_or_id)
+    verify_checksums(directory, what="checkpoint")
     config = read_checkpoint_config(directory)
     model = OMGDenoiser(config.backbone, config.modalities)
     _load_into(model.backbone, directory / MODEL_WEIGHTS_NAME)

@@ -18,23 +18,20 @@ angles, slerp for the root quaternion.
 
 from __future__ import annotations
 
-import contextlib
-import io as _stdio
 import json
 import logging
-import os
-import tempfile
 import zipfile
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
 
 from omg_core._version import __version__
-from omg_core.errors import ConfigError, MotionFormatError
+from omg_core import limits
+from omg_core.errors import ConfigError, InputFileError, MotionFormatError, UntrustedFileError
+from omg_core.fileio import atomic_write  # re-exported: the one atomic-write helper lives in omg_core.fileio
 from omg_core.motion.g1 import NUM_BODIES, QPOS_DIM
 from omg_core.motion.rotations import quat_slerp
 from omg_core.motion.validation import (
@@ -157,29 +154,6 @@ class Motion:
 # --------------------------------------------------------------------------- helpers
 
 
-@contextlib.contextmanager
-def atomic_write(path: str | Path) -> Iterator[IO[bytes]]:
-    """Open a temporary file next to ``path`` for binary writing; on success it replaces ``path``.
-
-    Readers never see a half-written file: the data is flushed and fsynced,
-    then moved into place with ``os.replace``. On error the temporary file is
-    removed and ``path`` is left untouched.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            yield handle
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp_name)
-        raise
-
-
 def resample_qpos(qpos: np.ndarray, source_fps: float, target_fps: float) -> np.ndarray:
     """Resample (T, 36) wxyz qpos from ``source_fps`` to ``target_fps``.
 
@@ -198,6 +172,7 @@ def resample_qpos(qpos: np.ndarray, source_fps: float, target_fps: float) -> np.
     step = source_fps / target_fps  # source frames per target frame
     # Slack keeps a last frame whose time is an exact multiple from being lost to rounding.
     num_out = int(np.floor((num_frames - 1) / step + 1e-9)) + 1
+    limits.check_frames(num_out, f"resampling {num_frames} frames from {source_fps:g} to {target_fps:g} fps")
     position = np.arange(num_out, dtype=np.float64) * step  # fractional source index of each output frame
     lower = np.floor(position + 1e-9).astype(np.int64)
     lower = np.minimum(lower, num_frames - 1)
@@ -218,10 +193,11 @@ def _unreadable(path: Path, exc: BaseException) -> MotionValidationError:
 
 
 def _read_bytes(path: Path) -> bytes:
+    """The whole file, bounded (``file_bytes``); devices, FIFOs and directories are refused before reading."""
     try:
-        return path.read_bytes()
-    except OSError as exc:
-        raise _unreadable(path, exc) from exc
+        return limits.read_bytes(path, "motion file")
+    except InputFileError as exc:
+        raise MotionValidationError(ValidationIssue(IssueKind.UNREADABLE, str(exc))) from None
 
 
 def _parse_csv(path: Path, data: bytes, expected_columns: int = QPOS_DIM) -> tuple[np.ndarray, np.ndarray]:
@@ -238,6 +214,7 @@ def _parse_csv(path: Path, data: bytes, expected_columns: int = QPOS_DIM) -> tup
             )
         ) from exc
     raw_lines = text.splitlines()
+    limits.check_frames(len(raw_lines), f"{path} (lines of CSV)")
     rows: list[str] = []
     line_numbers: list[int] = []
     for number, raw in enumerate(raw_lines, start=1):
@@ -329,29 +306,11 @@ def _log_issues(report: ValidationReport) -> None:
 
 
 def _load_npz(path: Path) -> dict[str, np.ndarray]:
-    """All arrays of an ``.npz`` without unpickling; errors name the file and key."""
-    data = _read_bytes(path)
-    if not data:
-        raise MotionValidationError(ValidationIssue(IssueKind.EMPTY_FILE, f"{path}: empty file"))
+    """All arrays of an ``.npz`` without unpickling, sizes bounded before inflating; errors name the file and key."""
     try:
-        archive = np.load(_stdio.BytesIO(data), allow_pickle=False)
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-        raise MotionValidationError(
-            ValidationIssue(IssueKind.UNREADABLE, f"{path}: not a readable .npz archive ({exc})")
-        ) from exc
-    if not isinstance(archive, np.lib.npyio.NpzFile):
-        raise MotionValidationError(
-            ValidationIssue(IssueKind.UNREADABLE, f"{path}: a single .npy array, expected an .npz archive")
-        )
-    arrays: dict[str, np.ndarray] = {}
-    with archive:
-        for key in archive.files:
-            try:
-                arrays[key] = archive[key]
-            except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-                message = f"{path}: array {key!r} cannot be loaded without pickle ({exc})"
-                raise MotionValidationError(ValidationIssue(IssueKind.BAD_ARRAY, message, column=key)) from exc
-    return arrays
+        return limits.load_npz(path, "motion .npz")
+    except (InputFileError, UntrustedFileError) as exc:
+        raise MotionValidationError(ValidationIssue(IssueKind.UNREADABLE, str(exc))) from None
 
 
 def _float_array(arrays: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray:
@@ -386,6 +345,8 @@ def _qpos_array(arrays: dict[str, np.ndarray], path: Path) -> np.ndarray:
                 IssueKind.BAD_ARRAY, f"{path}: no 'qpos' array (found keys: {sorted(arrays) or 'none'})", column="qpos"
             )
         )
+    if arrays["qpos"].ndim >= 1:
+        limits.check_frames(arrays["qpos"].shape[0], f"{path}: 'qpos'")
     qpos = _float_array(arrays, "qpos", path)
     check_num_columns(qpos, source=f"{path}: 'qpos'")
     check_min_frames(qpos.shape[0], min_frames=1, source=f"{path}: 'qpos'")
@@ -403,6 +364,10 @@ def detect_format(path: str | Path) -> MotionFormat:
     if suffix == ".csv":
         return "g1-csv"
     if suffix == ".npz":
+        try:
+            limits.regular_file(path, "motion .npz")
+        except InputFileError as exc:
+            raise MotionValidationError(ValidationIssue(IssueKind.UNREADABLE, str(exc))) from None
         try:
             with zipfile.ZipFile(path) as archive:
                 names = {Path(name).stem for name in archive.namelist()}

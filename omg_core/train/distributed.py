@@ -32,12 +32,9 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
         if not torch.cuda.is_available():
             raise ConfigError("device 'cuda' requested but CUDA is not available (use --set device=cpu)")
         return torch.device("cuda", local_rank % max(1, torch.cuda.device_count()))
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device {name!r} requested but CUDA is not available")
-    if device.type == "mps" and not torch.backends.mps.is_available():
-        raise ConfigError("device 'mps' requested but MPS is not available")
-    return device
+    from omg_core.devices import parse_device
+
+    return parse_device(name)
 
 
 def _env_int(name: str) -> int:
