@@ -166,7 +166,13 @@ def save_safetensors(tensors: Mapping[str, Any], path: str | os.PathLike, metada
 # --------------------------------------------------------------------------- directories
 
 
-def replace_directory(staging: Path, target: Path, *, is_ours: Callable[[Path], bool] | None = None) -> None:
+def replace_directory(
+    staging: Path,
+    target: Path,
+    *,
+    is_ours: Callable[[Path], bool] | None = None,
+    error: type[OverwriteRefusedError] = OverwriteRefusedError,
+) -> None:
     """Move the finished ``staging`` directory to ``target``; an existing target is swapped out, then removed.
 
     ``is_ours(target)`` must hold for an existing, non-empty target (it carries
@@ -177,11 +183,9 @@ def replace_directory(staging: Path, target: Path, *, is_ours: Callable[[Path], 
     if target.exists() or target.is_symlink():
         if target.is_dir() and not target.is_symlink():
             if any(target.iterdir()) and is_ours is not None and not is_ours(target):
-                raise OverwriteRefusedError(
-                    f"{target}: exists and was not written by omg (no marker file); refusing to replace it"
-                )
+                raise error(f"{target}: exists and was not written by omg (no marker file); refusing to replace it")
         elif is_ours is not None:
-            raise OverwriteRefusedError(f"{target}: exists and is not a directory; refusing to replace it")
+            raise error(f"{target}: exists and is not a directory; refusing to replace it")
         retired = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
         os.replace(target, retired)
         os.replace(staging, target)
@@ -264,30 +268,32 @@ def check_replaceable(
     is_ours: Callable[[Path], bool],
     inputs: Iterable[str | os.PathLike] = (),
     what: str = "directory",
+    error: type[OverwriteRefusedError] = OverwriteRefusedError,
 ) -> None:
     """May ``out`` be written? It must not exist, or ``overwrite`` is set and it is ours and no input.
 
     ``is_ours(out)`` says whether ``out`` carries omg's marker (a dataset
-    manifest, a run file). An ``out`` that is, contains or lies inside one of
-    ``inputs`` is refused even with ``overwrite``: replacing it would delete
-    what the command reads.
+    manifest, a run file). An ``out`` that is or contains one of ``inputs`` is
+    refused even with ``overwrite`` (and even when it does not exist yet):
+    replacing it would delete what the command reads.
     """
     out = Path(out)
     resolved = out.resolve()
     for source in inputs:
         source_path = Path(source).resolve()
-        if _inside(source_path, resolved) or _inside(resolved, source_path):
-            relation = "is" if source_path == resolved else ("contains" if _inside(source_path, resolved) else "is inside")
-            raise OverwriteRefusedError(
-                f"--out {out} {relation} the input {source}; choose an --out outside the command's inputs"
+        if _inside(source_path, resolved):  # replacing out would delete the input
+            relation = "is" if source_path == resolved else "contains"
+            raise error(
+                f"--out {out} {relation} the input {source}; choose an --out that is not one of the command's "
+                "inputs (nor a folder holding one)"
             )
     if not (out.exists() or out.is_symlink()):
         return
     if not overwrite:
-        raise OverwriteRefusedError(f"{out}: already exists (pass --overwrite to replace it)")
+        raise error(f"{out}: already exists (pass --overwrite to replace it)")
     empty_dir = out.is_dir() and not out.is_symlink() and not any(out.iterdir())
     if not empty_dir and not (out.is_dir() and not out.is_symlink() and is_ours(out)):
-        raise OverwriteRefusedError(
+        raise error(
             f"{out}: exists and is not an omg {what} (no marker file); --overwrite only replaces what omg wrote. "
             "Move or delete it yourself, or choose another --out"
         )

@@ -157,16 +157,11 @@ def test_same_inputs_give_the_same_dataset_and_overwrite_replaces(
 ) -> None:
     out = tmp_path / "again"
     build_dataset([folder], out, _options(g1_moves_dir))
-    first = json.loads((built / "manifest.json").read_text())["files"]
-    second = json.loads((out / "manifest.json").read_text())["files"]
-    # safetensors writes its metadata in hash-map order, so only the normalizer's tensors are comparable
-    normalizer = "normalizer.safetensors"
-    assert {k: v["sha256"] for k, v in first.items() if k != normalizer} == {
-        k: v["sha256"] for k, v in second.items() if k != normalizer
-    }
-    a, b = DatasetStore.open(built).normalizer, DatasetStore.open(out).normalizer
-    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=0)
-    torch.testing.assert_close(a.raw_std, b.raw_std, rtol=0, atol=0)
+    # byte for byte: no timestamp in the manifest, canonical safetensors headers (issue 21)
+    files = sorted(path.relative_to(built) for path in built.rglob("*") if path.is_file())
+    assert files == sorted(path.relative_to(out) for path in out.rglob("*") if path.is_file())
+    for name in files:
+        assert (built / name).read_bytes() == (out / name).read_bytes(), name
     result = build_dataset([folder], out, _options(g1_moves_dir, val_fraction=0.0), overwrite=True)
     assert result.summary["splits"]["val"]["clips"] == 0
     assert DatasetStore.open(out).manifest["build_options"]["val_fraction"] == 0.0

@@ -167,7 +167,13 @@ def build(
         float | None,
         typer.Option("--source-fps", help="Rate of sources that record none (g1-csv: 60).", show_default=False),
     ] = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing dataset at --out.")] = False,
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            "--overwrite",
+            help="Replace an existing dataset at --out (only a directory omg built as a dataset, never a source).",
+        ),
+    ] = False,
     robot: RobotOption = None,
     json_output: JsonOption = False,
 ) -> None:
@@ -228,7 +234,7 @@ def build(
 def info(
     dataset: Annotated[Path, typer.Argument(help="A dataset directory built by `omg data build`.", show_default=False)],
     verify: Annotated[
-        bool, typer.Option("--verify", help="Hash every file against the manifest (default: sizes and quick hashes).")
+        bool, typer.Option("--verify", help="Re-hash every file against the manifest (default: once per process).")
     ] = False,
     json_output: JsonOption = False,
 ) -> None:
@@ -237,7 +243,7 @@ def info(
 
     from omg_core.data.store import DatasetStore
 
-    store = DatasetStore.open(dataset, verify="full" if verify else "quick")
+    store = DatasetStore.open(dataset, verify="full" if verify else "once")
     summary = store.summary()
     report = store.report()
     if json_output:
@@ -246,3 +252,31 @@ def info(
     console = Console()
     print_summary(summary, console)
     print_rejections(report, console)
+
+
+@data_app.command("verify")
+def verify(
+    dataset: Annotated[Path, typer.Argument(help="A dataset directory built by `omg data build`.", show_default=False)],
+    json_output: JsonOption = False,
+) -> None:
+    """Check DATASET completely: manifest schema and digest, every file's size and SHA-256, clip and segment bounds.
+
+    Exit status 2 when anything is wrong (each problem is listed); use it after copying a dataset.
+    """
+    from omg_core.data.errors import DatasetError
+    from omg_core.data.verify import verify_dataset
+
+    report = verify_dataset(dataset)
+    if json_output:
+        typer.echo(json.dumps(report.to_dict(), indent=2))
+    else:
+        for check in report.checks:
+            typer.echo(f"ok  {check}")
+        for problem in report.problems:
+            typer.echo(f"BAD {problem}")
+        typer.echo(
+            f"{dataset}: {report.files} files, {report.bytes / 2**20:.1f} MiB hashed in {report.seconds:.1f} s"
+            + (f"; fingerprint {report.fingerprint}" if report.fingerprint else "")
+        )
+    if not report.ok:
+        raise DatasetError(f"{dataset}: {len(report.problems)} problem(s); the first: {report.problems[0]}")

@@ -66,7 +66,12 @@ def filter_command(
             "--full-rollout", help="Keep simulating a clip after its fall is certain (slower; default stops)."
         ),
     ] = False,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing dataset at --out.")] = False,
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            "--overwrite", help="Replace an existing dataset at --out (only a dataset omg built, never DATASET itself)."
+        ),
+    ] = False,
     robot: RobotOption = None,
     json_output: JsonOption = False,
 ) -> None:

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from omg_core.errors import OMGError
+from omg_core.errors import OMGError, OverwriteRefusedError
 
-__all__ = ["ClipRejected", "DatasetError", "DatasetIncompleteError", "SourceError"]
+__all__ = ["ClipRejected", "DatasetError", "DatasetIncompleteError", "DatasetOverwriteError", "SourceError"]
 
 
 class DatasetError(OMGError, ValueError):
@@ -13,6 +13,10 @@ class DatasetError(OMGError, ValueError):
 
 class DatasetIncompleteError(DatasetError):
     """The dataset was not (fully) built: no manifest, or a file it lists is missing or changed."""
+
+
+class DatasetOverwriteError(DatasetError, OverwriteRefusedError):
+    """``--out`` exists and may not be replaced: no ``--overwrite``, not an omg dataset, or an input of the build."""
 
 
 class SourceError(OMGError, ValueError):

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from omg_core.data.canonical import world_features
-from omg_core.data.errors import ClipRejected, DatasetError, SourceError
+from omg_core.data.errors import ClipRejected, DatasetError, DatasetOverwriteError, SourceError
 from omg_core.data.options import BuildOptions
 from omg_core.data.records import Rejection, SourceClip, SourceItem, TextSpan
 from omg_core.data.segment import segment_clip
@@ -40,15 +40,17 @@ from omg_core.data.store import (
     DatasetStore,
     StagedClip,
     finish_partial,
+    is_dataset_dir,
     partial_dir,
     write_dataset,
     write_json_atomic,
 )
 from omg_core.data.validate import BuildReport, DroppedSegment, apply_joint_limits, check_jumps, rejection_from_error
-from omg_core.errors import MotionFormatError
+from omg_core.errors import InputFileError, LimitExceededError, MotionFormatError
+from omg_core.fileio import atomic_write, check_replaceable
+from omg_core.locking import DirectoryLock
 from omg_core.motion.features import FEATURE_DIM
 from omg_core.motion.g1 import G1
-from omg_core.motion.io import atomic_write
 from omg_core.motion.validation import ValidationReport
 
 __all__ = ["CACHE_VERSION", "BuildResult", "Progress", "build_dataset", "prepare_clip", "split_of"]
@@ -218,16 +220,32 @@ def build_dataset(
     out = Path(out)
     if not sources:
         raise SourceError("no sources given")
-    if out.exists() and not overwrite:
-        raise DatasetError(f"{out}: already exists (pass --overwrite to replace it)")
+    inputs = [Path(s) for s in sources] + ([Path(options.captions)] if options.captions is not None else [])
+    check_replaceable(
+        out, overwrite=overwrite, is_ours=is_dataset_dir, inputs=inputs, what="dataset", error=DatasetOverwriteError
+    )
+    work = partial_dir(out)
+    work.mkdir(parents=True, exist_ok=True)
+    with DirectoryLock(work, what="dataset build"):  # one builder per --out; released however the process ends
+        return _build_locked(sources, out, work, options, inputs=inputs, overwrite=overwrite, progress=progress)
+
+
+def _build_locked(
+    sources: Sequence[str | Path],
+    out: Path,
+    work: Path,
+    options: BuildOptions,
+    *,
+    inputs: list[Path],
+    overwrite: bool,
+    progress: Progress | None,
+) -> BuildResult:
     report_progress = progress or (lambda stage, done, total, label: None)
     g1 = G1.load(options.robot)
     hashes = _Hashes()
     robot_sha = hashes(g1.mjcf_path)
     readers: list[SourceReader] = [open_source(Path(s), options) for s in sources]
 
-    work = partial_dir(out)
-    work.mkdir(parents=True, exist_ok=True)
     build_key = hashlib.sha256(
         json.dumps(
             {"options": options.model_dump(mode="json"), "sources": [str(r.root) for r in readers], "robot": robot_sha},
@@ -277,7 +295,7 @@ def build_dataset(
                 arrays, meta = prepare_clip(clip, g1, options)
                 entry = {"meta": meta}
                 cache.put(key, arrays, entry)
-            except (ClipRejected, MotionFormatError) as exc:
+            except (ClipRejected, MotionFormatError, LimitExceededError, InputFileError) as exc:
                 entry = {"rejected": rejection_from_error(item, exc).to_dict()}
                 cache.put(key, None, entry)
         if "rejected" in entry:
@@ -314,6 +332,7 @@ def build_dataset(
         stats_max_windows=options.stats_max_windows,
         overwrite=overwrite,
         on_stage=lambda stage: report_progress(stage, 0, 1, stage),
+        inputs=inputs,
     )
     store = DatasetStore.open(out)
     return BuildResult(out, store.summary(), report, processed=processed, cached=cached)

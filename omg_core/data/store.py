@@ -21,9 +21,13 @@ never straddle two. Shards are plain ``.npy`` files opened with
 
 A dataset is written into ``DATASET.partial/`` and moved into place with one
 ``os.replace`` after the manifest is written, so ``DATASET/`` either does not
-exist or is complete. :meth:`DatasetStore.open` refuses a directory without a
-manifest and checks every listed file's size and a quick hash (first and last
-MiB) — ``verify="full"`` hashes everything.
+exist or is complete; the same sources and options give the same bytes.
+:meth:`DatasetStore.open` refuses a directory without a manifest, validates
+the manifest and the clip table strictly (:mod:`omg_core.data.manifest`: paths
+confined to the dataset, every clip's rows inside its shard) and checks every
+listed file's size and SHA-256 — hashed once per process (``verify="once"``,
+the default); ``"quick"`` hashes only the first and last MiB, ``"full"``
+re-hashes every time (``omg data verify``).
 """
 
 from __future__ import annotations
@@ -36,19 +40,21 @@ import shutil
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
 from omg_core._version import __version__
-from omg_core.data.errors import DatasetError, DatasetIncompleteError
+from omg_core.data.errors import DatasetError, DatasetIncompleteError, DatasetOverwriteError
 from omg_core.data.records import AUDIO_DIM, HUMAN_DIM
 from omg_core.data.validate import BuildReport
 from omg_core.motion.features import FEATURE_DIM
 from omg_core.motion.g1 import QPOS_DIM
-from omg_core.motion.io import atomic_write
+from omg_core.errors import InputFileError, OMGError, UntrustedFileError
+from omg_core.fileio import check_replaceable, fsync_directory, preallocate, replace_directory
+from omg_core.fileio import write_json_atomic as _write_json
+from omg_core.fileio import write_npy_atomic as _write_npy
 from omg_core.motion.normalizer import Normalizer
 
 __all__ = [
@@ -100,14 +106,24 @@ _QUICK_BYTES = 1 << 20
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
-    text = json.dumps(data, indent=1, sort_keys=False, allow_nan=False, ensure_ascii=False) + "\n"
-    with atomic_write(path) as handle:
-        handle.write(text.encode("utf-8"))
+    _write_json(path, data)
 
 
 def write_npy_atomic(path: Path, array: np.ndarray) -> None:
-    with atomic_write(path) as handle:
-        np.save(handle, np.ascontiguousarray(array), allow_pickle=False)
+    _write_npy(path, array)
+
+
+def is_dataset_dir(path: Path) -> bool:
+    """Does ``path`` carry a dataset's marker (an ``omg-dataset`` manifest, or an unfinished build's cache)?"""
+    manifest = Path(path) / MANIFEST_FILE
+    if manifest.is_file():
+        try:
+            with open(manifest, "rb") as handle:
+                head = handle.read(4096)
+        except OSError:
+            return False
+        return b'"format": "omg-dataset"' in head or b'"format":"omg-dataset"' in head
+    return Path(path).name.endswith(".partial") and (Path(path) / "cache").is_dir()
 
 
 def quick_sha256(path: Path) -> str:
@@ -186,8 +202,13 @@ class DatasetStore:
     # ----------------------------------------------------------------- opening
 
     @classmethod
-    def open(cls, root: str | os.PathLike[str], verify: Literal["none", "quick", "full"] = "quick") -> DatasetStore:
+    def open(
+        cls, root: str | os.PathLike[str], verify: Literal["none", "quick", "once", "full"] = "once"
+    ) -> DatasetStore:
         """Open a complete dataset; raise :class:`DatasetIncompleteError` for a half-built or damaged one."""
+        from omg_core.data.manifest import parse_clips, parse_manifest
+        from omg_core.limits import read_bytes, read_json
+
         root = Path(root)
         if not root.is_dir():
             hint = ""
@@ -202,27 +223,36 @@ class DatasetStore:
                 )
             raise DatasetIncompleteError(f"{root}: no {MANIFEST_FILE}: not a (complete) OMG dataset")
         try:
-            manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise DatasetIncompleteError(f"{manifest_path}: unreadable manifest ({exc})") from exc
-        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-            raise DatasetError(f"{manifest_path}: field 'format' is not {FORMAT!r}: not an OMG dataset")
-        version = manifest.get("format_version")
-        if version != FORMAT_VERSION:
+            raw = read_json(manifest_path, "an OMG dataset manifest")
+        except OMGError as exc:
+            raise DatasetIncompleteError(f"unreadable manifest: {exc}") from None
+        if isinstance(raw, dict) and raw.get("format") == FORMAT and raw.get("format_version") != FORMAT_VERSION:
             raise DatasetError(
-                f"{manifest_path}: format_version {version!r}, this omg ({__version__}) reads {FORMAT_VERSION}"
+                f"{manifest_path}: format_version {raw.get('format_version')!r}, this omg ({__version__}) reads "
+                f"{FORMAT_VERSION}"
             )
-        if manifest.get("complete") is not True:
-            raise DatasetIncompleteError(f"{manifest_path}: the manifest does not mark the dataset complete")
-        files = manifest.get("files")
-        if not isinstance(files, dict) or not files:
-            raise DatasetIncompleteError(f"{manifest_path}: field 'files' is missing or empty")
-        if verify != "none":
-            for name, record in files.items():
-                _verify_file(root, name, record, full=verify == "full")
-        clips = _read_json(root / CLIPS_FILE)
+        parsed = parse_manifest(manifest_path, raw)
+        manifest = raw
+        for name, record in parsed.files.items():
+            _verify_file(root, name, record.model_dump(), mode=verify)
+        for required in (CLIPS_FILE, SEGMENTS_FILE, CAPTIONS_FILE):
+            if required not in parsed.files:
+                raise DatasetIncompleteError(f"{manifest_path}: field 'files' does not list {required}")
+        try:
+            clips = parse_clips(root / CLIPS_FILE, read_bytes(root / CLIPS_FILE, "clip table", bound="json_bytes"), parsed)
+        except InputFileError as exc:
+            raise DatasetIncompleteError(str(exc)) from None
         caption_sets = _read_json(root / CAPTIONS_FILE)
-        segments = np.load(root / SEGMENTS_FILE, allow_pickle=False)
+        if not isinstance(caption_sets, list) or not all(
+            isinstance(entry, list) and all(isinstance(text, str) for text in entry) for entry in caption_sets
+        ):
+            raise DatasetError(f"{root / CAPTIONS_FILE}: expected a list of lists of captions")
+        from omg_core.limits import load_npy
+
+        try:
+            segments = load_npy(root / SEGMENTS_FILE, "segment table")
+        except OMGError as exc:
+            raise DatasetError(str(exc)) from None
         if segments.ndim != 2 or segments.shape[1] != 4 or segments.dtype != np.int64:
             raise DatasetError(f"{root / SEGMENTS_FILE}: expected int64 (S, 4), got {segments.dtype} {segments.shape}")
         store = cls(root, manifest, clips, segments, caption_sets)
@@ -230,6 +260,7 @@ class DatasetStore:
         return store
 
     def _check_consistency(self) -> None:
+        """Counts match the manifest; every clip's rows lie in its shard, every segment in its clip and captions."""
         counts = self.manifest.get("counts", {})
         if counts.get("clips") != len(self.clips) or counts.get("segments") != len(self.segments):
             raise DatasetIncompleteError(
@@ -238,6 +269,63 @@ class DatasetStore:
             )
         if len(self.segments) and (self.segments[:, 0].max() >= len(self.clips) or self.segments[:, 0].min() < 0):
             raise DatasetError(f"{self.root / SEGMENTS_FILE}: a segment names a clip that does not exist")
+        for kind in self.shard_kinds:
+            for shard in range(self.num_shards):
+                if shard_name(kind, shard) not in self.manifest["files"]:
+                    raise DatasetIncompleteError(f"{self.root}: the manifest does not list {shard_name(kind, shard)}")
+        rows = self.shard_rows()
+        end = self.clip_row + self.clip_frames
+        past = np.flatnonzero(end > rows[self.clip_shard]) if len(self.clip_shard) else np.zeros(0, dtype=np.int64)
+        if past.size:
+            number = int(past[0])
+            raise DatasetError(
+                f"{self.root / CLIPS_FILE}: clip {number} ({self.clip_ids[number]}) covers rows {self.clip_row[number]}.."
+                f"{end[number]} of shard {self.clip_shard[number]}, which has {rows[self.clip_shard[number]]} rows"
+            )
+        if len(self.segments):
+            start, stop, captions = self.segments[:, 1], self.segments[:, 2], self.segments[:, 3]
+            bad = (start < 0) | (stop <= start) | (stop > self.clip_frames[self.segments[:, 0]])
+            bad |= (captions < -1) | (captions >= len(self.caption_sets))
+            if bad.any():
+                row = int(np.flatnonzero(bad)[0])
+                raise DatasetError(
+                    f"{self.root / SEGMENTS_FILE}: segment {row} {self.segments[row].tolist()} lies outside its clip "
+                    f"({self.clip_frames[self.segments[row, 0]]} frames) or names a caption set that does not exist"
+                )
+
+    def shard_rows(self) -> np.ndarray:
+        """Rows of each shard (from the qpos and world shards' headers; they must agree)."""
+        from omg_core.limits import load_npy
+
+        rows = np.zeros(max(self.num_shards, 1), dtype=np.int64)
+        for shard in range(self.num_shards):
+            found = set()
+            for kind in self.shard_kinds:
+                dtype, channels = SHARD_KINDS[kind]
+                try:
+                    array = load_npy(self.root / shard_name(kind, shard), f"{kind} shard", mmap=True)
+                except OMGError as exc:
+                    raise DatasetError(str(exc)) from None
+                expected = (array.shape[0], channels) if channels is not None else (array.shape[0],)
+                if array.shape != expected or array.dtype != np.dtype(dtype):
+                    raise DatasetError(
+                        f"{self.root / shard_name(kind, shard)}: expected {dtype} {expected}, got {array.dtype} "
+                        f"{array.shape}"
+                    )
+                found.add(array.shape[0])
+            if len(found) > 1:
+                raise DatasetError(f"{self.root}: the shards numbered {shard} disagree on their rows ({sorted(found)})")
+            rows[shard] = found.pop() if found else 0
+        return rows
+
+    def fingerprint(self) -> str:
+        """What identifies this dataset's content: its manifest digest (SHA-256 of the manifest for older builds)."""
+        from omg_core.data.manifest import manifest_digest
+
+        digest = self.manifest.get("digest")
+        if isinstance(digest, str):
+            return digest
+        return manifest_digest(self.manifest)
 
     # ----------------------------------------------------------------- properties
 
@@ -376,28 +464,43 @@ class DatasetStore:
 
 
 def _read_json(path: Path) -> Any:
+    from omg_core.limits import read_json
+
+    if not path.exists():
+        raise DatasetIncompleteError(f"{path}: missing")
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise DatasetIncompleteError(f"{path}: missing") from exc
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DatasetError(f"{path}: unreadable ({exc})") from exc
+        return read_json(path, "a dataset file")
+    except OMGError as exc:
+        raise DatasetError(f"unreadable: {exc}") from None
 
 
-def _verify_file(root: Path, name: str, record: dict[str, Any], *, full: bool) -> None:
-    path = root / name
+def _verify_file(root: Path, name: str, record: dict[str, Any], *, mode: str) -> None:
+    """Size and hash of a manifest-listed file; ``name`` must stay inside ``root`` (checked before any stat)."""
+    from omg_core.integrity import file_sha256, verified_once
+    from omg_core.limits import path_confined
+
+    try:
+        path = path_confined(name, root, "manifest file entry")
+    except UntrustedFileError as exc:
+        raise DatasetError(str(exc)) from None
     if not path.is_file():
-        raise DatasetIncompleteError(f"{path}: listed in the manifest but missing")
+        raise DatasetIncompleteError(f"{root / name}: listed in the manifest but missing")
+    if mode == "none":
+        return
     size = path.stat().st_size
     if size != record.get("size"):
-        raise DatasetIncompleteError(f"{path}: {size} bytes, the manifest says {record.get('size')} (truncated?)")
-    if full:
-        from omg_core.data.sidecars import file_sha256
-
-        if file_sha256(path) != record.get("sha256"):
-            raise DatasetIncompleteError(f"{path}: content hash differs from the manifest (file changed)")
-    elif quick_sha256(path) != record.get("quick_sha256"):
-        raise DatasetIncompleteError(f"{path}: content differs from the manifest (file changed)")
+        raise DatasetIncompleteError(f"{root / name}: {size} bytes, the manifest says {record.get('size')} (truncated?)")
+    if mode == "quick":
+        same = quick_sha256(path) == record.get("quick_sha256")
+    elif mode == "once":
+        same = verified_once(path, str(record.get("sha256")))
+    else:
+        same = file_sha256(path) == record.get("sha256")
+    if not same:
+        raise DatasetIncompleteError(
+            f"{root / name}: content differs from the manifest's SHA-256 (file changed or damaged; "
+            "`omg data verify` checks every file)"
+        )
 
 
 # --------------------------------------------------------------------------- writing
@@ -448,7 +551,10 @@ def _write_shards(
             final = root / shard_name(kind, shard)
             temp = final.with_name(f".{final.name}.{uuid.uuid4().hex}.tmp")
             shape = (rows, channels) if channels is not None else (rows,)
-            outputs[kind] = (temp, np.lib.format.open_memmap(temp, mode="w+", dtype=dtype, shape=shape))
+            target = np.lib.format.open_memmap(temp, mode="w+", dtype=dtype, shape=shape)
+            outputs[kind] = (temp, target)
+            with open(temp, "r+b") as handle:  # a full disk fails here, not as SIGBUS on a mapped page
+                preallocate(handle.fileno(), target.offset + target.nbytes, final)
         try:
             for i in members:
                 row, frames = placements[i][1], int(clips[i].meta["frames"])
@@ -462,6 +568,7 @@ def _write_shards(
             for kind, (temp, target) in outputs.items():
                 target.flush()
                 del target
+                os.chmod(temp, 0o666 & ~_umask())
                 os.replace(temp, root / shard_name(kind, shard))
         finally:
             for temp, _ in outputs.values():
@@ -482,17 +589,20 @@ def write_dataset(
     stats_max_windows: int | None,
     overwrite: bool = False,
     on_stage: Callable[[str], None] | None = None,
+    inputs: Sequence[str | os.PathLike[str]] = (),
 ) -> Path:
     """Write a complete dataset into ``<out>.partial`` and move it to ``out``.
 
     ``manifest`` holds the caller's fields (build options, sources, robot,
     window, fps); this adds counts, file records and the completion flag.
     Anything already in ``<out>.partial`` other than a ``cache/`` folder is
-    replaced. Returns ``out``.
+    replaced. ``out`` may replace only an omg dataset, and never one of ``inputs``
+    (:func:`~omg_core.fileio.check_replaceable`). Returns ``out``.
     """
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise DatasetError(f"{out}: already exists (pass overwrite / --overwrite to replace it)")
+    check_replaceable(
+        out, overwrite=overwrite, is_ours=is_dataset_dir, inputs=inputs, what="dataset", error=DatasetOverwriteError
+    )
     if not clips:
         raise DatasetError(f"{out}: no clip passed validation; nothing to write (see the rejections)")
     stage = on_stage or (lambda name: None)
@@ -528,7 +638,7 @@ def write_dataset(
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "omg_version": __version__,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        **_created(),
         **manifest,
         "num_shards": num_shards,
         "shard_kinds": list(kinds),
@@ -560,31 +670,42 @@ def write_dataset(
     names += [shard_name(kind, shard) for shard in range(num_shards) for kind in kinds]
     manifest["files"] = {name: file_record(work / name) for name in names}
     manifest["complete"] = True
+    from omg_core.data.manifest import manifest_digest
+
+    manifest["digest"] = manifest_digest(manifest)
     write_json_atomic(work / MANIFEST_FILE, manifest)
     finish_partial(work, out, overwrite=overwrite)
     return out
 
 
+def _created() -> dict[str, str]:
+    """A build time only when ``SOURCE_DATE_EPOCH`` gives one: builds are byte-reproducible by default."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    if not epoch.isdigit():
+        return {}
+    from datetime import datetime, timezone
+
+    return {"created": datetime.fromtimestamp(int(epoch), timezone.utc).isoformat(timespec="seconds")}
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def finish_partial(work: Path, out: Path, *, overwrite: bool) -> None:
-    """Drop the build cache and move a finished ``work`` directory to ``out`` (replacing it if allowed)."""
+    """Drop the build cache and move a finished ``work`` directory to ``out`` (replacing a dataset if allowed)."""
     cache = work / "cache"
     if cache.exists():
         shutil.rmtree(cache)
-    # Temp files are created 0600; a dataset is meant to be shared like any other output.
-    umask = os.umask(0)
-    os.umask(umask)
-    for path in work.rglob("*"):
+    umask = _umask()
+    for path in work.rglob("*"):  # temp files are created 0600; a dataset is shared like any other output
         if path.is_file():
             path.chmod(0o666 & ~umask)
-    old = None
-    if out.exists():
-        if not overwrite:
-            raise DatasetError(f"{out}: already exists (pass overwrite / --overwrite to replace it)")
-        old = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
-        os.replace(out, old)
-    os.replace(work, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    check_replaceable(out, overwrite=overwrite, is_ours=is_dataset_dir, error=DatasetOverwriteError)
+    replace_directory(work, out, is_ours=is_dataset_dir, error=DatasetOverwriteError)
+    fsync_directory(out.parent)
 
 
 def subset_dataset(
@@ -665,4 +786,5 @@ def subset_dataset(
         shard_frames=int(options.get("shard_frames", 1 << 22)),
         stats_max_windows=options.get("stats_max_windows", 100_000),
         overwrite=overwrite,
+        inputs=[store.root],
     )

@@ -144,6 +144,12 @@ def rejection_from_error(item: SourceItem, exc: Exception) -> Rejection:
         )
     if isinstance(exc, MotionFormatError):
         return Rejection(item.clip_id, item.source, item.label, "bad_file", str(exc))
+    from omg_core.errors import InputFileError, LimitExceededError
+
+    if isinstance(exc, LimitExceededError):
+        return Rejection(item.clip_id, item.source, item.label, "over_limit", str(exc))
+    if isinstance(exc, InputFileError):
+        return Rejection(item.clip_id, item.source, item.label, "unreadable", str(exc))
     raise TypeError(f"not a rejection: {type(exc).__name__}: {exc}")
 
 

@@ -119,15 +119,30 @@ def gather_rows(
     if out is None:
         out = torch.from_numpy(np.empty(shape, dtype=first.dtype))
     target = out.numpy()
+    if rows.size and (int(rows.min()) < 0 or length < 0):
+        raise DatasetError(f"{store.root}: window rows must be >= 0, got {int(rows.min())}")
     if shards.size and (shards == shards[0]).all():
+        _check_rows(store, first, int(shards[0]), rows, length, kind)
         flat = target.reshape((rows.size * length,) + first.shape[1:])  # (B, length, ...) -> (B * length, ...)
-        # mode="clip" writes straight into ``out`` (mode="raise" buffers); rows come from validated windows
+        # every index was checked above, so "clip" never clips: it is only the mode that writes straight into
+        # ``out`` (mode="raise" buffers the result first)
         np.take(first, (rows[:, None] + offsets).reshape(-1), axis=0, out=flat, mode="clip")
         return out
     for shard in np.unique(shards):
         members = np.flatnonzero(shards == shard)
-        target[members] = np.take(store.shard(kind, int(shard)), rows[members][:, None] + offsets, axis=0)
+        array = store.shard(kind, int(shard))
+        _check_rows(store, array, int(shard), rows[members], length, kind)
+        target[members] = np.take(array, rows[members][:, None] + offsets, axis=0)
     return out
+
+
+def _check_rows(store: DatasetStore, shard: np.ndarray, index: int, rows: np.ndarray, length: int, kind: str) -> None:
+    """Windows ``rows .. rows + length`` must lie inside the shard: never read (or clip to) another clip's rows."""
+    if rows.size and int(rows.max()) + length > shard.shape[0]:
+        raise DatasetError(
+            f"{store.root}: a window reads rows {int(rows.max())}..{int(rows.max()) + length} of {kind} shard {index}, "
+            f"which has {shard.shape[0]} rows (damaged dataset: run `omg data verify`)"
+        )
 
 
 def _empty(shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
@@ -201,7 +216,7 @@ class WindowDataset(Dataset):
         caption_seed: int = 0,
         generator: torch.Generator | None = None,
         stride: int = 1,
-        verify: Literal["none", "quick", "full"] = "quick",
+        verify: Literal["none", "quick", "once", "full"] = "once",
     ) -> None:
         self.store = dataset if isinstance(dataset, DatasetStore) else DatasetStore.open(dataset, verify=verify)
         self.split = split

@@ -35,12 +35,11 @@ from typing import Any
 import numpy as np
 import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import save as safetensors_save
 from torch import Tensor, nn
 
 from omg_core._version import __version__
 from omg_core.errors import CheckpointError, ConfigError, MotionFormatError
-from omg_core.motion.io import atomic_write
+from omg_core.fileio import save_safetensors
 
 __all__ = [
     "DEFAULT_STD_FLOOR",
@@ -374,9 +373,7 @@ class Normalizer(nn.Module):
         }
         if self.count is not None:
             metadata["count"] = str(self.count)
-        payload = safetensors_save(tensors, metadata=metadata)
-        with atomic_write(path) as handle:
-            handle.write(payload)
+        save_safetensors(tensors, path, metadata)  # atomic; canonical header, so the same statistics give the same bytes
         return path
 
     @classmethod

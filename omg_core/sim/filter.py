@@ -378,10 +378,16 @@ def filter_dataset(
 
     config = config or FilterConfig()
     dataset, out = Path(dataset), Path(out)
-    if out.exists() and not overwrite:
-        raise FilterError(f"{out}: already exists (pass overwrite / --overwrite to replace it)")
     if out.resolve() == dataset.resolve():
         raise FilterError(f"{out}: the output must differ from the input dataset")
+    from omg_core.data.errors import DatasetOverwriteError
+    from omg_core.data.store import is_dataset_dir
+    from omg_core.fileio import check_replaceable
+
+    # before any clip runs: --overwrite replaces only a dataset omg built, never the input
+    check_replaceable(
+        out, overwrite=overwrite, is_ours=is_dataset_dir, inputs=[dataset], what="dataset", error=DatasetOverwriteError
+    )
     store = DatasetStore.open(dataset)
     robot = str(G1.load(config.robot).mjcf_path)  # fail here, not in every worker, on a bad --robot
     if config.tracker not in available_trackers():
