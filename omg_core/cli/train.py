@@ -44,10 +44,20 @@ ResumeOption = Annotated[
         "unless options change it.",
     ),
 ]
+ForceResumeOption = Annotated[
+    bool,
+    typer.Option(
+        "--force-resume",
+        help="Resume (implies --resume) even if the dataset or the modalities differ from the run's; the override "
+        "is logged to RUN/metrics.jsonl.",
+    ),
+]
 DeviceOption = Annotated[
     str | None, typer.Option("--device", help="auto, cpu, cuda or cuda:N.", show_default=False)
 ]
-SeedOption = Annotated[int | None, typer.Option("--seed", help="Seed of the run.", show_default=False)]
+SeedOption = Annotated[
+    int | None, typer.Option("--seed", min=0, max=2**64 - 1, help="Seed of the run (0 .. 2**64-1).", show_default=False)
+]
 
 
 def register(app: typer.Typer) -> None:
@@ -84,7 +94,13 @@ def _build_config(
     data: dict[str, Any] = {}
     saved = None if resume_from is None else resume_from / "train_config.json"
     if saved is not None and saved.is_file():
-        data = json.loads(saved.read_text(encoding="utf-8"))
+        from omg_core.limits import read_json
+
+        data = read_json(saved, "the run's training config")
+        if not isinstance(data, dict):
+            from omg_core.errors import ConfigError
+
+            raise ConfigError(f"{saved}: expected a JSON object (the run's TrainConfig)")
     if config_file is not None:
         data = _merge(data, load_config_file(config_file))
     if modalities is not None:
@@ -100,10 +116,10 @@ def _build_config(
     return TrainConfig.from_dict(data, source=str(config_file) if config_file is not None else None)
 
 
-def _run(config: Any, out: Path, resume: bool, json_output: bool) -> None:
+def _run(config: Any, out: Path, resume: bool, json_output: bool, force_resume: bool = False) -> None:
     from omg_core.train.trainer import Trainer
 
-    result = Trainer(config, out, resume=resume).fit()
+    result = Trainer(config, out, resume=resume or force_resume, force_resume=force_resume).fit()
     if int(os.environ.get("RANK", "0")) != 0:
         return
     summary = result.to_dict()
@@ -164,6 +180,7 @@ def train(
     config_file: ConfigFileOption = None,
     sets: SetOption = None,
     resume: ResumeOption = False,
+    force_resume: ForceResumeOption = False,
     device: DeviceOption = None,
     seed: SeedOption = None,
     json_output: JsonOption = False,
@@ -182,12 +199,12 @@ def train(
         "device": device,
         "seed": seed,
     }
-    config = _build_config(config_file, options, sets, modalities, out if resume else None)
+    config = _build_config(config_file, options, sets, modalities, out if resume or force_resume else None)
     if config.finetune is not None:
         from omg_core.errors import ConfigError
 
         raise ConfigError("the config has a 'finetune' section: use `omg finetune` (or remove the section)")
-    _run(config, out, resume, json_output)
+    _run(config, out, resume, json_output, force_resume)
 
 
 def finetune(
@@ -213,6 +230,7 @@ def finetune(
     config_file: ConfigFileOption = None,
     sets: SetOption = None,
     resume: ResumeOption = False,
+    force_resume: ForceResumeOption = False,
     device: DeviceOption = None,
     seed: SeedOption = None,
     json_output: JsonOption = False,
@@ -233,5 +251,5 @@ def finetune(
         "device": device,
         "seed": seed,
     }
-    config = _build_config(config_file, options, sets, None, out if resume else None)
-    _run(config, out, resume, json_output)
+    config = _build_config(config_file, options, sets, None, out if resume or force_resume else None)
+    _run(config, out, resume, json_output, force_resume)

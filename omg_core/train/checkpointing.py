@@ -6,12 +6,17 @@ One checkpoint is a directory ``RUN/checkpoints/step-NNNNNNNN/``::
     optimizer.safetensors    every tensor of the optimizer state (keys "state.<param index>.<name>")
     ema.safetensors          the EMA shadow weights (when EMA is on)
     state.json               step, data position, LR schedule, optimizer hyper-parameters and scalar
-                             state, EMA counter, metric window, every rank's RNG states, the TrainConfig
+                             state, EMA counter, metric window, every rank's RNG states, the TrainConfig,
+                             the fingerprint of the data and modalities the run trains on
+    SHA256SUMS               the content hash of every file above (written last)
 
 It is written into a hidden temporary sibling and renamed into place in one
 ``os.replace``, so a run killed at any moment (SIGKILL included) leaves either
 the complete checkpoint or none; :func:`prune_checkpoints` then keeps the
-last K. RNG states are stored as JSON (Python's and NumPy's Mersenne Twister
+last K. Loading checks every hash: a checkpoint that was damaged later (a
+flipped bit in the EMA weights, a truncated copy) is a
+:class:`~omg_core.errors.CheckpointCorruptError`, and
+:func:`load_latest_good_checkpoint` falls back to the newest one that is intact. RNG states are stored as JSON (Python's and NumPy's Mersenne Twister
 words, torch generator states as hex), the optimizer's non-tensor state as
 tagged JSON (tuples stay tuples).
 """
@@ -23,7 +28,8 @@ import os
 import random
 import re
 import shutil
-import tempfile
+import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,12 +37,13 @@ from typing import Any
 import numpy as np
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from torch import Tensor
 
 from omg_core._version import __version__
 from omg_core.errors import CheckpointError
-from omg_core.motion.io import atomic_write
+from omg_core.fileio import atomic_write, save_safetensors, staged_directory
+from omg_core.integrity import verify_checksums, write_checksums
 
 __all__ = [
     "CHECKPOINT_DIR",
@@ -46,6 +53,7 @@ __all__ = [
     "checkpoint_name",
     "latest_checkpoint",
     "list_checkpoints",
+    "load_latest_good_checkpoint",
     "load_training_checkpoint",
     "optimizer_state_from_flat",
     "optimizer_state_to_flat",
@@ -208,7 +216,11 @@ def remove_stale_partials(run_dir: str | os.PathLike) -> list[Path]:
     root = Path(run_dir) / CHECKPOINT_DIR
     if not root.is_dir():
         return []
-    stale = [entry for entry in root.iterdir() if entry.name.startswith(".") and entry.name.endswith(_PARTIAL_SUFFIX)]
+    stale = [
+        entry
+        for entry in root.iterdir()
+        if entry.name.startswith(".") and (entry.name.endswith(_PARTIAL_SUFFIX) or ".old-" in entry.name)
+    ]
     for entry in stale:
         shutil.rmtree(entry, ignore_errors=True)
     return stale
@@ -262,13 +274,13 @@ def save_training_checkpoint(
     root = Path(run_dir) / CHECKPOINT_DIR
     root.mkdir(parents=True, exist_ok=True)
     target = root / checkpoint_name(step)
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=_PARTIAL_SUFFIX, dir=root))
-    try:
+    # the same step saved again (e.g. the final save of a resumed run) swaps the old one out
+    with staged_directory(target, is_ours=lambda path: (path / STATE_NAME).is_file(), suffix=_PARTIAL_SUFFIX) as staging:
         save_pretrained(model, staging / MODEL_DIR, normalizer=normalizer, fps=fps, metadata=metadata)
         tensors, optimizer_meta = optimizer_state_to_flat(optimizer_state)
-        save_file(tensors, staging / OPTIMIZER_NAME, metadata={"omg_version": __version__})
+        save_safetensors(tensors, staging / OPTIMIZER_NAME, {"omg_version": __version__})
         if ema_tensors is not None:
-            save_file(ema_tensors, staging / EMA_NAME, metadata={"omg_version": __version__})
+            save_safetensors(ema_tensors, staging / EMA_NAME, {"omg_version": __version__})
         document = {
             "format": STATE_FORMAT,
             "format_version": STATE_FORMAT_VERSION,
@@ -279,16 +291,7 @@ def save_training_checkpoint(
             "has_ema": ema_tensors is not None,
         }
         _write_json(staging / STATE_NAME, document)
-        if target.exists():  # the same step saved again (e.g. the final save of a resumed run)
-            retired = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", suffix=_PARTIAL_SUFFIX, dir=root))
-            os.replace(target, retired / target.name)
-            os.replace(staging, target)
-            shutil.rmtree(retired, ignore_errors=True)
-        else:
-            os.replace(staging, target)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+        write_checksums(staging)
     return target
 
 
@@ -300,18 +303,25 @@ def _load_safetensors(path: Path) -> dict[str, Tensor]:
 
 
 def load_training_checkpoint(path: str | os.PathLike) -> TrainingCheckpoint:
-    """Read a checkpoint directory written by :func:`save_training_checkpoint` (validated)."""
+    """Read a checkpoint directory written by :func:`save_training_checkpoint` (hashes checked, validated)."""
+    from omg_core.errors import OMGError
+    from omg_core.limits import read_json
+
     path = Path(path)
     state_path = path / STATE_NAME
     if not state_path.is_file():
         raise CheckpointError(f"{path}: not a training checkpoint (no {STATE_NAME})")
+    verify_checksums(path, what="training checkpoint")
     try:
-        state = json.loads(state_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{state_path}: unreadable JSON ({exc})") from exc
+        state = read_json(state_path, "a training state")
+    except OMGError as exc:
+        raise CheckpointError(str(exc)) from None
     if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
         raise CheckpointError(f"{state_path}: field 'format' must be {STATE_FORMAT!r}")
-    if int(state.get("format_version", 0)) > STATE_FORMAT_VERSION:
+    version = state.get("format_version", 0)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise CheckpointError(f"{state_path}: field 'format_version' must be an integer, got {version!r}")
+    if version > STATE_FORMAT_VERSION:
         raise CheckpointError(
             f"{state_path}: format_version {state['format_version']} is newer than this omg supports "
             f"({STATE_FORMAT_VERSION}); upgrade omg"
@@ -319,6 +329,10 @@ def load_training_checkpoint(path: str | os.PathLike) -> TrainingCheckpoint:
     for key in ("step", "optimizer", "data", "rng"):
         if key not in state:
             raise CheckpointError(f"{state_path}: missing field {key!r}")
+    if not isinstance(state["step"], int) or isinstance(state["step"], bool) or state["step"] < 0:
+        raise CheckpointError(f"{state_path}: field 'step' must be a non-negative integer, got {state['step']!r}")
+    if not isinstance(state["optimizer"], dict) or not isinstance(state["data"], dict):
+        raise CheckpointError(f"{state_path}: fields 'optimizer' and 'data' must be objects")
     if not (path / MODEL_DIR).is_dir():
         raise CheckpointError(f"{path}: missing the {MODEL_DIR}/ weights directory")
     optimizer_path = path / OPTIMIZER_NAME
@@ -336,3 +350,37 @@ def load_training_checkpoint(path: str | os.PathLike) -> TrainingCheckpoint:
         optimizer_tensors=_load_safetensors(optimizer_path),
         ema_tensors=ema,
     )
+
+
+def load_latest_good_checkpoint(
+    run_dir: str | os.PathLike, *, notice: Callable[[str], None] | None = None
+) -> TrainingCheckpoint | None:
+    """The newest checkpoint of ``run_dir`` that loads and matches its hashes; None when there is none.
+
+    A damaged newer checkpoint is moved aside to ``step-N.damaged-XXXX`` (kept,
+    never deleted: it is the user's data) and ``notice`` says which one is used
+    instead. Raises :class:`CheckpointError` when every checkpoint is damaged.
+    """
+    found = list_checkpoints(run_dir)
+    errors: list[str] = []
+    for step, path in reversed(found):
+        try:
+            checkpoint = load_training_checkpoint(path)
+            from omg_core.model.pretrained import load_pretrained
+
+            load_pretrained(checkpoint.model_dir)  # the weights too: hashes, names, shapes, finite values
+        except CheckpointError as exc:
+            errors.append(f"{path.name}: {exc}")
+            aside = path.with_name(f"{path.name}.damaged-{uuid.uuid4().hex[:6]}")
+            os.replace(path, aside)
+            if notice is not None:
+                notice(f"checkpoint {path.name} is damaged ({exc}); moved it to {aside.name}, trying the previous one")
+            continue
+        if errors and notice is not None:
+            notice(f"resuming from {path.name}, the newest intact checkpoint")
+        return checkpoint
+    if errors:
+        raise CheckpointError(
+            f"{run_dir}: every checkpoint is damaged (moved aside as *.damaged-*): " + "; ".join(errors[:3])
+        )
+    return None

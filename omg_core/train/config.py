@@ -137,9 +137,9 @@ class DataConfig(_Section):
     fraction: float = Field(
         1.0, gt=0, le=1, description="Keep this fraction of the training slices (paper's slicing, fixed seed)."
     )
-    fraction_seed: int = Field(0, description="Seed of the fraction shuffle.")
+    fraction_seed: int = Field(0, ge=0, lt=2**64, description="Seed of the fraction shuffle.")
     num_workers: int = Field(0, ge=0, description="DataLoader worker processes.")
-    caption_seed: int = Field(0, description="Seed of the per-(epoch, window) caption choice.")
+    caption_seed: int = Field(0, ge=0, lt=2**64, description="Seed of the per-(epoch, window) caption choice.")
 
 
 class FinetuneConfig(_Section):
@@ -179,7 +179,7 @@ class TrainConfig(_Section):
         "Gaussian noise of a std drawn uniformly from [0, history_noise] (0: off, the paper). Makes the model "
         "robust to its own slightly-off history when it replans; validation always sees clean history.",
     )
-    seed: int = Field(0, description="Seed of initialization, data order, noise, timesteps and dropout.")
+    seed: int = Field(0, ge=0, lt=2**64, description="Seed of initialization, data order, noise, timesteps and dropout.")
     device: str = Field("auto", description="auto (cuda:LOCAL_RANK if available, else cpu), cpu, cuda, cuda:N.")
     num_threads: int | None = Field(
         None, ge=1, description="torch intra-op threads per process (None: torch's default, or OMP_NUM_THREADS)."

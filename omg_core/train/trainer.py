@@ -1,6 +1,7 @@
 """The training loop: single process or ``torchrun`` DDP, resumable bit-for-bit.
 
-Run directory layout (``omg train --out RUN``)::
+Run directory layout (``omg train --out RUN``; one writer at a time: the
+directory is ``flock``-ed while a run writes it, see :mod:`omg_core.locking`)::
 
     RUN/
       train_config.json          the resolved TrainConfig of the run
@@ -18,6 +19,13 @@ rows. Data order is ``DistributedSampler(seed, epoch)``; the data position is
 (epoch, micro-batches consumed). Hence a run resumed from a checkpoint
 replays exactly the steps an uninterrupted run takes, and ``N`` processes
 with batch ``b`` compute the gradients one process computes with batch ``N·b``.
+
+Resuming checks the run's *fingerprint* (the dataset's manifest digest, the
+modalities and the plugins providing them, stored in every checkpoint)
+against the current one: other data means a different run, so it is refused
+unless ``force_resume`` (``--force-resume``), which is logged. A damaged latest
+checkpoint (its hashes no longer match) is moved aside and the previous intact
+one is used, with a notice.
 """
 
 from __future__ import annotations
@@ -42,7 +50,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 from omg_core.diffusion.guidance import HISTORY_KEY
 from omg_core.diffusion.loss import x0_mse
 from omg_core.diffusion.schedule import CosineSchedule
-from omg_core.errors import CheckpointError, ConfigError, OMGError
+from omg_core.errors import CheckpointError, ConfigError, OMGError, ResumeMismatchError
+from omg_core.locking import DirectoryLock
 from omg_core.model.conditioning import Condition, drop
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import (
@@ -52,13 +61,14 @@ from omg_core.model.pretrained import (
     NORMALIZER_NAME,
     save_pretrained,
 )
-from omg_core.motion.io import atomic_write
+from omg_core.fileio import atomic_write
 from omg_core.motion.normalizer import Normalizer
 from omg_core.train.batching import ConditionBuilder, FeatureRenormalizer
 from omg_core.train.checkpointing import (
+    TrainingCheckpoint,
     capture_rng_state,
     latest_checkpoint,
-    load_training_checkpoint,
+    load_latest_good_checkpoint,
     prune_checkpoints,
     remove_stale_partials,
     restore_rng_state,
@@ -323,6 +333,7 @@ class Trainer:
             (e.g. to derive a modality from the motion window).
         collate_fn: batch collation (default: the dataset's ``collate``).
         resume: continue from the latest checkpoint of ``run_dir`` (fresh if it has none).
+        force_resume: resume even when the data or modalities differ from the run's (logged).
         console: a rich console for the progress bar and notices (default: stderr).
     """
 
@@ -338,11 +349,15 @@ class Trainer:
         batch_transform: BatchTransform | None = None,
         collate_fn: Callable[[Any], Any] | None = None,
         resume: bool = False,
+        force_resume: bool = False,
         console: Any = None,
     ) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
-        self.resume = resume
+        self.resume = resume or force_resume
+        self.force_resume = force_resume
+        self._lock = DirectoryLock(self.run_dir, what="training run")
+        self._checkpoint: TrainingCheckpoint | None = None
         self.batch_transform = batch_transform
         if config.num_threads is not None:
             # On a busy CPU host, fewer intra-op threads than cores avoids threads waiting on each other.
@@ -428,6 +443,7 @@ class Trainer:
         self.ddp_model: nn.Module = self.model
         self._draw_cache: tuple[Any, ...] | None = None
         self.metrics = _MetricsLog(self.run_dir, self.ctx.is_main, config.logging.tensorboard)
+        self.fingerprint = self._fingerprint()
         self._resume_from = self._check_run_dir()
 
     # ----------------------------------------------------------------- helpers
@@ -464,18 +480,58 @@ class Trainer:
         return checkpoint
 
     def _prepare_run_dir(self) -> int | None:
-        """Create RUN and record the config; returns the step to resume from (None: fresh)."""
-        checkpoint = self._resume_from
+        """Lock RUN, create it and record the config; returns the step to resume from (None: fresh)."""
         self.ctx.barrier()  # every rank has looked at RUN before rank 0 writes to it
         if self.ctx.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
+            self._lock.acquire()  # a second `omg train --out RUN` stops here; released however this one ends
+            self._resume_from = self._check_run_dir()  # again, under the lock: another run may have written RUN
             remove_stale_partials(self.run_dir)
+            if self.resume and self._resume_from is not None:
+                self._checkpoint = load_latest_good_checkpoint(self.run_dir, notice=self.notice)
             with atomic_write(self.run_dir / TRAIN_CONFIG_NAME) as handle:
                 handle.write((self.config.to_json() + "\n").encode("utf-8"))
         self.ctx.barrier()
-        if self.resume and checkpoint is None:
+        if not self.ctx.is_main and self.resume and self._resume_from is not None:
+            self._checkpoint = load_latest_good_checkpoint(self.run_dir)  # rank 0 moved damaged ones aside
+        if self.resume and self._checkpoint is None:
             self.notice(f"{self.run_dir}: no checkpoint to resume from; starting from step 0")
-        return None if checkpoint is None else load_training_checkpoint(checkpoint).step
+        return None if self._checkpoint is None else self._checkpoint.step
+
+    def _fingerprint(self) -> dict[str, Any]:
+        """What the run trains on: the dataset's digest and the modalities with their plugins' versions."""
+        from omg_core.plugins import modality_provider
+
+        store = getattr(_base_dataset(self.train_dataset), "store", None)
+        fingerprint = getattr(store, "fingerprint", None)
+        modalities = {}
+        for name in sorted(self.model.modality_names):
+            info = modality_provider(name)
+            modalities[name] = {"plugin": info.package or info.name, "version": info.version}
+        return {"dataset": fingerprint() if callable(fingerprint) else None, "modalities": modalities}
+
+    def _check_fingerprint(self, saved: Mapping[str, Any] | None, path: Path) -> None:
+        if not saved:
+            return  # a checkpoint from before fingerprints: nothing to compare
+        differences = []
+        if saved.get("dataset") is not None and self.fingerprint["dataset"] is not None:
+            if saved["dataset"] != self.fingerprint["dataset"]:
+                differences.append(
+                    f"the dataset changed (manifest digest {str(saved['dataset'])[:12]}... -> "
+                    f"{str(self.fingerprint['dataset'])[:12]}...)"
+                )
+        if saved.get("modalities") != self.fingerprint["modalities"]:
+            differences.append(f"modalities {saved.get('modalities')} -> {self.fingerprint['modalities']}")
+        if not differences:
+            return
+        if not self.force_resume:
+            raise ResumeMismatchError(
+                f"{path}: --resume on other data than the run started with: " + "; ".join(differences)
+                + ". Use a new --out, or --force-resume to continue anyway (recorded in metrics.jsonl)"
+            )
+        self.notice("--force-resume: continuing although " + "; ".join(differences))
+        self.metrics.write({"type": "force_resume", "step": int(self._checkpoint.step if self._checkpoint else 0),
+                            "differences": differences})
 
     def _check_resumable(self, saved: Mapping[str, Any]) -> None:
         current = json.loads(self.config.to_json())
@@ -699,6 +755,7 @@ class Trainer:
             "log_window": window,
             "rng": [json.loads(item) for item in gathered] if gathered is not None else [],
             "train_config": json.loads(self.config.to_json()),
+            "fingerprint": self.fingerprint,
         }
 
     def save_checkpoint(self, step: int, stream: _BatchStream, window: dict[str, float], samples: int) -> Path | None:
@@ -721,10 +778,11 @@ class Trainer:
         return path
 
     def _restore(self, step: int) -> dict[str, Any]:
-        path = latest_checkpoint(self.run_dir)
-        if path is None:
+        checkpoint = self._checkpoint
+        if checkpoint is None:
             raise CheckpointError(f"{self.run_dir}: the checkpoint of step {step} disappeared")
-        checkpoint = load_training_checkpoint(path)
+        path = checkpoint.path
+        self._check_fingerprint(checkpoint.state.get("fingerprint"), path)
         from omg_core.model.pretrained import load_pretrained
 
         saved_model, _, _ = load_pretrained(checkpoint.model_dir)
@@ -779,6 +837,7 @@ class Trainer:
         finally:
             self.metrics.close()
             self.ctx.close()
+            self._lock.release()
 
     def _fit(self) -> TrainResult:
         config = self.config
@@ -831,7 +890,9 @@ class Trainer:
             extra={"finetune": self._finetune_info} if self._finetune_info else {},
         )
         if self.ctx.is_main:
-            self.export({"training": {k: v for k, v in result.to_dict().items() if k not in ("run_dir", "export_dir")}})
+            # no wall-clock figures in the export: the same run gives the same files, byte for byte
+            skip = ("run_dir", "export_dir", "seconds", "samples_per_second")
+            self.export({"training": {k: v for k, v in result.to_dict().items() if k not in skip}})
         self.ctx.barrier()
         return result
 
@@ -954,19 +1015,23 @@ class Trainer:
 
 
 def _link_export(run_dir: Path, final: Path) -> None:
-    """RUN/config.json etc. -> final/... (relative links; copies where links are unsupported)."""
+    """RUN/config.json etc. -> final/... (relative links, each swapped in atomically; copies without symlinks)."""
     for name in EXPORT_LINKS:
         link = run_dir / name
         source = Path(FINAL_DIR) / name
         if link.is_symlink() and os.readlink(link) == str(source):
             continue
-        if link.is_symlink() or link.is_file():
-            link.unlink()
-        elif link.is_dir():
+        if link.is_dir() and not link.is_symlink():
             shutil.rmtree(link)
+        temp = run_dir / f".{name}.link-{os.getpid()}"
         try:
-            link.symlink_to(source, target_is_directory=name == MODALITY_DIR)
+            temp.unlink(missing_ok=True)
+            temp.symlink_to(source, target_is_directory=name == MODALITY_DIR)
+            os.replace(temp, link)
         except OSError:  # e.g. Windows without the symlink privilege: copy (not atomic)
+            temp.unlink(missing_ok=True)
+            if link.is_symlink() or link.is_file():
+                link.unlink()
             if (final / name).is_dir():
                 shutil.copytree(final / name, link)
             elif (final / name).exists():
