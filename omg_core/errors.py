@@ -58,6 +58,10 @@ class OverwriteRefusedError(OMGError, ValueError):
     """``--overwrite`` names something omg did not create, or an input of the same command."""
 
 
+class CheckpointOverwriteError(CheckpointError, OverwriteRefusedError):
+    """A save would replace a directory that is not an omg checkpoint."""
+
+
 class RunLockedError(OMGError, RuntimeError):
     """Another omg process is writing the same run or dataset directory."""
 

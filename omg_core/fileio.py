@@ -29,6 +29,7 @@ from typing import IO, Any
 from omg_core.errors import DiskFullError, OutputPathError, OverwriteRefusedError, disk_full
 
 __all__ = [
+    "atomic_path",
     "atomic_write",
     "canonical_safetensors",
     "check_output_file",
@@ -91,6 +92,34 @@ def atomic_write(path: str | os.PathLike, *, mode: int | None = None) -> Iterato
         full = disk_full(exc, path)
         if full is not None and full is not exc:
             raise full from exc
+        raise
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """For writers that need a file *name* (encoders, exporters): yield a temporary path that replaces ``path``.
+
+    The temporary file has ``path``'s suffix (writers pick the format by it);
+    on error it is removed and ``path`` is untouched.
+    """
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+        os.close(fd)
+    except OSError as exc:
+        raise_disk_full(exc, path)
+        raise
+    try:
+        yield Path(tmp_name)
+        with open(tmp_name, "rb+") as handle:
+            os.fsync(handle.fileno())
+        os.chmod(tmp_name, 0o666 & ~_umask())
+        os.replace(tmp_name, path)
+    except BaseException as exc:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp_name)
+        raise_disk_full(exc, path)
         raise
 
 
@@ -183,7 +212,9 @@ def replace_directory(
     if target.exists() or target.is_symlink():
         if target.is_dir() and not target.is_symlink():
             if any(target.iterdir()) and is_ours is not None and not is_ours(target):
-                raise error(f"{target}: exists and was not written by omg (no marker file); refusing to replace it")
+                raise error(
+                    f"{target}: exists and is not an omg checkpoint or dataset (no marker file); refusing to replace it"
+                )
         elif is_ours is not None:
             raise error(f"{target}: exists and is not a directory; refusing to replace it")
         retired = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
@@ -198,7 +229,11 @@ def replace_directory(
 
 @contextlib.contextmanager
 def staged_directory(
-    target: str | os.PathLike, *, is_ours: Callable[[Path], bool] | None = None, suffix: str = ".partial"
+    target: str | os.PathLike,
+    *,
+    is_ours: Callable[[Path], bool] | None = None,
+    suffix: str = ".partial",
+    error: type[OverwriteRefusedError] = OverwriteRefusedError,
 ) -> Iterator[Path]:
     """Yield a hidden empty sibling of ``target`` to fill; on success it becomes ``target`` (see replace_directory).
 
@@ -215,7 +250,7 @@ def staged_directory(
     try:
         yield staging
         staging.chmod(0o777 & ~_umask())
-        replace_directory(staging, target, is_ours=is_ours)
+        replace_directory(staging, target, is_ours=is_ours, error=error)
     except BaseException as exc:
         shutil.rmtree(staging, ignore_errors=True)
         full = disk_full(exc, target)

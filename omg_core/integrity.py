@@ -107,7 +107,7 @@ def verify_checksums(directory: str | os.PathLike, *, what: str = "checkpoint") 
     for name, expected in entries.items():
         path = root / name
         if not path.is_file():
-            raise CheckpointCorruptError(f"{path}: listed in {CHECKSUMS_NAME} but missing ({what} incomplete)")
+            raise CheckpointCorruptError(f"{path}: missing (listed in {CHECKSUMS_NAME}: the {what} is incomplete)")
         if not verified_once(path, expected):
             raise CheckpointCorruptError(
                 f"{path}: content differs from its hash in {root / CHECKSUMS_NAME} (damaged or edited {what})"

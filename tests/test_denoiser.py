@@ -151,8 +151,8 @@ def test_save_load_round_trip_identical_outputs(plugin, tmp_path):
     model = _trained_like(OMGDenoiser("tiny", ["constant", "tag"]))
     normalizer = Normalizer.from_data(torch.randn(500, F, dtype=torch.float64))
     out_dir = save_pretrained(model, tmp_path / "run", normalizer=normalizer, metadata={"steps": 3})
-    assert sorted(p.name for p in out_dir.iterdir()) == ["config.json", "modalities", "model.safetensors",
-                                                           "normalizer.safetensors"]
+    assert sorted(p.name for p in out_dir.iterdir()) == ["SHA256SUMS", "config.json", "modalities",
+                                                           "model.safetensors", "normalizer.safetensors"]
     loaded, loaded_norm, config = load_pretrained(out_dir)
     assert config.preset == "tiny" and config.metadata == {"steps": 3}
     assert [m.kind for m in config.modalities] == ["constant", "tag"]
@@ -190,7 +190,7 @@ def test_load_errors_are_clear(plugin, tmp_path):
     weights = ckpt / "model.safetensors"
     data = weights.read_bytes()
     weights.write_bytes(data[: len(data) // 2])
-    with pytest.raises(CheckpointError, match="model.safetensors: unreadable or truncated"):
+    with pytest.raises(CheckpointError, match="model.safetensors: content differs from its hash"):
         load_pretrained(ckpt)
 
     # config that does not match the weights

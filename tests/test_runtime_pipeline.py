@@ -257,11 +257,14 @@ def test_x0_is_clipped_to_the_data_range_when_the_normalizer_has_one(run_dir, pi
     assert not pipe.clip_x0 and pipe.generate(seed=1, steps=STEPS).meta["clip_x0"] is False
     with pytest.raises(ConfigError, match="no data range"):
         pipe.generate(seed=1, steps=STEPS, clip_x0=True)
+    from omg_core.model.pretrained import seal_checkpoint
+
     narrow = tmp_path / "narrow"
     shutil.copytree(run_dir, narrow)
     normalizer = Normalizer.load(narrow / "normalizer.safetensors")
     spread = 0.1 * normalizer.std  # a tenth of σ either side of the mean: the tiny model's output leaves it
     normalizer.with_range(normalizer.mean - spread, normalizer.mean + spread).save(narrow / "normalizer.safetensors")
+    seal_checkpoint(narrow)  # a weights file replaced by hand: record its new hash
     clipped = OMG.from_pretrained(narrow, seam_blend_frames=0)
     assert clipped.clip_x0
     motion = clipped.generate(seed=1, steps=STEPS, seconds=3.0)

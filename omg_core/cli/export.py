@@ -36,8 +36,10 @@ def onnx(
     The graph takes x_t, t, the per-layer cross-attention keys/values, the attention bias, the anchor frame and
     the frame modulations, and returns x0_hat; batch and token count are dynamic. Needs the onnx extra.
     """
+    from omg_core.fileio import check_output_file
     from omg_core.runtime.export import export_pretrained_onnx
 
+    check_output_file(out, what="--out", suffixes=(".onnx",))
     report = export_pretrained_onnx(model, out, opset=opset, verify=verify)
     if json_output:
         typer.echo(json.dumps(report.to_dict(), indent=2))

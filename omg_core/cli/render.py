@@ -53,12 +53,14 @@ def render(
     With --side-by-side or --overlay the motion is first executed with the PD tracker (as `omg track` does).
     """
     from omg_core.errors import ConfigError
+    from omg_core.fileio import check_output_file
     from omg_core.motion.g1 import G1
     from omg_core.motion.io import load_motion
-    from omg_core.sim.render import RenderConfig, render_motion
+    from omg_core.sim.render import OUTPUT_SUFFIXES, RenderConfig, render_motion
 
     if side_by_side and overlay:
         raise ConfigError("choose one of --side-by-side and --overlay")
+    check_output_file(out, what="--out", suffixes=OUTPUT_SUFFIXES)
     loaded = load_motion(motion)
     qpos = loaded.qpos
     if seconds is not None:

@@ -52,6 +52,10 @@ def track(
 
     if root_assist is not None and root_assist == 0.0:
         root_assist = None
+    if out is not None:
+        from omg_core.fileio import check_output_file
+
+        check_output_file(out, what="--out", suffixes=(".npz",))
     loaded = load_motion(motion)
     g1 = G1.load(robot)
     config = ExecutorConfig(criteria=FallCriteria(reject_joint_limits=reject_joint_limits))

@@ -42,8 +42,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -520,8 +518,6 @@ class TextMotionEvaluator(nn.Module):
 
     def save_pretrained(self, directory: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
         """Write ``config.json`` + ``model.safetensors`` into ``directory`` atomically (staged, then renamed)."""
-        from safetensors.torch import save_file
-
         target = Path(directory)
         target.parent.mkdir(parents=True, exist_ok=True)
         payload = {
@@ -532,23 +528,12 @@ class TextMotionEvaluator(nn.Module):
             "text_width": self._text.width,
             "metadata": metadata or {},
         }
-        staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
-        try:
-            (staging / EVALUATOR_CONFIG_NAME).write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")
+        from omg_core.fileio import save_safetensors, staged_directory, write_text_atomic
+
+        with staged_directory(target, is_ours=lambda path: (path / EVALUATOR_CONFIG_NAME).is_file()) as staging:
+            write_text_atomic(staging / EVALUATOR_CONFIG_NAME, json.dumps(payload, indent=2, allow_nan=False) + "\n")
             state = {key: value.detach().cpu().contiguous().clone() for key, value in self.state_dict().items()}
-            save_file(state, str(staging / EVALUATOR_WEIGHTS_NAME), metadata={"omg_version": __version__})
-            if target.exists():
-                if not (target / EVALUATOR_CONFIG_NAME).exists() and any(target.iterdir()):
-                    raise CheckpointError(f"{target}: exists and is not an evaluator directory; refusing to replace it")
-                retired = target.with_name(f".{target.name}.old-{os.getpid()}")
-                os.replace(target, retired)
-                os.replace(staging, target)
-                shutil.rmtree(retired, ignore_errors=True)
-            else:
-                os.replace(staging, target)
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
-            raise
+            save_safetensors(state, staging / EVALUATOR_WEIGHTS_NAME, {"omg_version": __version__})
         return target
 
     @classmethod

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -249,15 +248,10 @@ def print_table(result: EvalResult, console: Console | None = None) -> None:
 
 
 def _atomic_bytes(path: Path, write: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(handle)
-    try:
-        write(temp)
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
+    from omg_core.fileio import atomic_path
+
+    with atomic_path(path) as staging:
+        write(str(staging))
 
 
 def render_plot(result: EvalResult, path: str | os.PathLike) -> Path:

@@ -363,18 +363,9 @@ def _write_motions(root: Path, qpos: np.ndarray, fps: float, samples: Sequence[E
 
 
 def write_json_atomic(path: Path, payload: Any) -> None:
-    import tempfile
+    from omg_core.fileio import write_json_atomic as write
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as stream:
-            json.dump(payload, stream, indent=2, allow_nan=False)
-            stream.write("\n")
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
+    write(path, payload, indent=2)
 
 
 # ----------------------------------------------------------------------------- inputs

@@ -7,13 +7,13 @@ Layout (no pickle anywhere)::
     normalizer.safetensors        feature mean/std (optional but written by every trainer)
     modalities/<name>.safetensors one file per plugin: its encoder + adapter (ModalityModule state)
 
-    SHA256SUMS                    content hash of every file above (``sha256sum -c`` format)
+    SHA256SUMS                    content hash of every weights file (``sha256sum -c`` format)
 
 Writes are atomic: everything goes to a temporary sibling directory that
 replaces the target in one rename, so an interrupted save never leaves a
 half-written checkpoint under the target name; the same model gives the same
 bytes. Loading checks ``SHA256SUMS`` (when present: directories from before
-it load as they did), validates the config strictly against the registry and
+it load as they did), so a flipped bit in any weight is an error; it validates the config strictly against the registry and
 every tensor's name and shape against the model the config describes, and
 reports all mismatches at once. A hub id is resolved offline unless downloads
 are allowed (:mod:`omg_core.hub`).
@@ -32,7 +32,7 @@ from safetensors.torch import load_file
 from torch import nn
 
 from omg_core._version import __version__
-from omg_core.errors import CheckpointError, OMGError
+from omg_core.errors import CheckpointError, CheckpointOverwriteError, OMGError
 from omg_core.fileio import save_safetensors, staged_directory, write_text_atomic
 from omg_core.integrity import write_checksums
 from omg_core.model.config import PRESETS, MotionDiTConfig
@@ -49,6 +49,7 @@ __all__ = [
     "save_pretrained",
     "load_pretrained",
     "resolve_checkpoint_dir",
+    "seal_checkpoint",
 ]
 
 CONFIG_NAME = "config.json"
@@ -129,7 +130,7 @@ def save_pretrained(
         metadata=metadata or {},
         recommended_guidance=recommended_guidance or {},
     )
-    with staged_directory(target, is_ours=is_checkpoint_dir) as staging:
+    with staged_directory(target, is_ours=is_checkpoint_dir, error=CheckpointOverwriteError) as staging:
         write_text_atomic(staging / CONFIG_NAME, config.model_dump_json(indent=2) + "\n")
         save_safetensors(_state_for_saving(model.backbone), staging / MODEL_WEIGHTS_NAME, {"omg_version": __version__})
         if normalizer is not None:
@@ -137,8 +138,18 @@ def save_pretrained(
         (staging / MODALITY_DIR).mkdir()
         for name, module in model.modality_modules.items():
             save_safetensors(_state_for_saving(module), staging / MODALITY_DIR / f"{name}.safetensors")
-        write_checksums(staging)
+        seal_checkpoint(staging)
     return target
+
+
+def seal_checkpoint(directory: str | os.PathLike) -> Path:
+    """(Re)write ``directory/SHA256SUMS`` over every ``*.safetensors`` file, e.g. after replacing one by hand.
+
+    Weights only: ``config.json`` is validated strictly on load and may be edited
+    (e.g. ``recommended_guidance``) without re-sealing.
+    """
+    root = Path(directory)
+    return write_checksums(root, sorted(p.relative_to(root).as_posix() for p in root.rglob("*.safetensors")))
 
 
 def is_checkpoint_dir(path: Path) -> bool:

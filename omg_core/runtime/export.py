@@ -32,7 +32,6 @@ import importlib.util
 import json
 import logging
 import os
-import tempfile
 import time
 import warnings
 from collections.abc import Iterator
@@ -350,15 +349,10 @@ def export_onnx(
         backbone.train(was_training)
     metadata = _metadata(model, normalizer, input_names, preset=preset, fps=fps, source=source)
     program.model.metadata_props.update(metadata)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, staging = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
-    try:
-        program.save(staging, external_data=False)
-        os.replace(staging, path)
-    except BaseException:
-        Path(staging).unlink(missing_ok=True)
-        raise
+    from omg_core.fileio import atomic_path
+
+    with atomic_path(path) as staging:
+        program.save(str(staging), external_data=False)
     opset_used = program.model.opset_imports.get("")
 
     max_abs_diff = None

@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from omg_core import limits
 from omg_core._version import __version__
 from omg_core.diffusion.guidance import (
     DEFAULT_GUIDANCE_SCALE,
@@ -202,6 +203,28 @@ class _Plan:
 # --------------------------------------------------------------------------- guidance
 
 
+def _check_scale(value: float, where: str) -> float:
+    """A user's guidance scale: finite and >= 0 (a negative scale would steer *away* from the condition)."""
+    value = float(value)
+    if not math.isfinite(value):
+        raise ConfigError(f"guidance: {where} must be finite, got {value}")
+    if value < 0:
+        raise ConfigError(
+            f"guidance: {where} is {value:g}; scales must be >= 0 (0: the condition is ignored, 1: plain "
+            "conditional sampling, above 1: stronger guidance)"
+        )
+    return value
+
+
+def check_seed(seed: Any) -> int:
+    """A sampling seed: an int in 0 .. 2**64-1 (what a torch generator accepts)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise ConfigError(f"seed must be an integer, got {seed!r}")
+    if not 0 <= int(seed) < 2**64:
+        raise ConfigError(f"seed {seed} is out of range: it must be in 0 .. 2**64-1")
+    return int(seed)
+
+
 def _parse_guidance_text(text: str) -> float | dict[str, float]:
     """``"2.5"`` -> 2.5; ``"text=3,audio=1.5"`` -> {"text": 3.0, "audio": 1.5}."""
     text = text.strip()
@@ -209,9 +232,10 @@ def _parse_guidance_text(text: str) -> float | dict[str, float]:
         raise ConfigError("guidance: empty string; give a scale (2.5) or name=scale pairs (text=3,audio=1.5)")
     if "=" not in text:
         try:
-            return float(text)
+            value = float(text)
         except ValueError:
             raise ConfigError(f"guidance: {text!r} is neither a number nor name=scale pairs") from None
+        return _check_scale(value, "the scale")
     scales: dict[str, float] = {}
     for part in text.split(","):
         name, sep, value = part.partition("=")
@@ -224,6 +248,7 @@ def _parse_guidance_text(text: str) -> float | dict[str, float]:
             scales[name] = float(value)
         except ValueError:
             raise ConfigError(f"guidance: the scale of {name!r} in {text!r} is not a number: {value!r}") from None
+        _check_scale(scales[name], f"the scale of {name!r}")
     return scales
 
 
@@ -267,8 +292,7 @@ def resolve_guidance(
     if isinstance(spec, bool):
         raise ConfigError(f"guidance: expected a number, a {{modality: scale}} mapping or a Guidance, got {spec!r}")
     if isinstance(spec, (int, float)):
-        if not math.isfinite(spec):
-            raise ConfigError(f"guidance: the scale must be finite, got {spec}")
+        _check_scale(spec, "the scale")
         return Guidance.global_scale(float(spec)) if present else Guidance.none()
     if isinstance(spec, Mapping):
         if known is not None:
@@ -278,6 +302,8 @@ def resolve_guidance(
                     f"guidance names {', '.join(map(repr, unknown))}, which {'is' if len(unknown) == 1 else 'are'} "
                     f"not a modality of this model (it has: {', '.join(known) or 'none'})"
                 )
+        for name, value in spec.items():
+            _check_scale(value, f"the scale of {name!r}")
         return Guidance.per_modality(
             {k: float(v) for k, v in spec.items() if k in present}, {**default_scales, **recommended}
         )
@@ -398,6 +424,9 @@ class OMG:
                     "e.g. OMG.from_pretrained('runs/demo') (train one with `omg train`)"
                 )
             path_or_hub_id = DEFAULT_MODEL_DIR
+        from omg_core.devices import parse_device
+
+        device = parse_device(device)  # a bad --device is a one-line error before any loading
         model, normalizer, config = load_pretrained(path_or_hub_id, device=device)
         if normalizer is None:
             raise CheckpointError(
@@ -674,7 +703,10 @@ class OMG:
             )
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ConfigError(f"steps must be a positive int, got {steps!r}")
+        seed = check_seed(seed)
         end_s = seconds if seconds is not None else timeline.end
+        if end_s is not None:
+            limits.check_seconds(end_s, "seconds (motion to generate)")  # an open-ended stream is the caller's to stop
         total_frames = None if end_s is None else round(end_s * fps)
         if total_frames is not None and total_frames < 1:
             raise ConfigError(f"seconds={end_s!r}: must cover at least one frame at {fps:g} FPS")
@@ -814,6 +846,8 @@ class OMG:
                 )
         if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
             raise ConfigError(f"seconds must be a positive number, got {seconds!r}")
+        limits.check_seconds(seconds, "seconds (motion to generate)")
+        check_seed(seed)
         fps, horizon = self.fps, self.horizon
         plan_seconds = horizon / fps
         execute = plan_seconds if execute_seconds is None else execute_seconds

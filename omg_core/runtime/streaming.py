@@ -276,6 +276,49 @@ def _splice(target: torch.Tensor, piece: torch.Tensor, lo: int, count: int) -> N
     target[:, lo : lo + count] = piece[:, :count].to(dtype=target.dtype)
 
 
+def _preprocess(spec: ModalitySpec, raw: Any, config: ModalityConfig, *, horizon: int, fps: float) -> Condition:
+    """``spec.preprocess`` with its result checked: a plugin's bug is a one-line error naming the plugin.
+
+    A frame modality's value must be ``[1, horizon, input_dim]``; a plugin that
+    raises something other than an :class:`~omg_core.errors.OMGError` is reported
+    as a :class:`~omg_core.errors.PluginError` (KeyboardInterrupt passes through:
+    the command stops with status 130).
+    """
+    from omg_core.errors import OMGError, PluginError
+    from omg_core.plugins.manager import modality_provider
+
+    def plugin() -> str:
+        try:
+            info = modality_provider(spec.name)
+        except OMGError:
+            return "an unknown plugin"
+        return f"plugin {info.package or info.name}"
+
+    try:
+        condition = spec.preprocess(raw, config, horizon=horizon, fps=fps)
+    except OMGError:
+        raise
+    except Exception as exc:
+        raise PluginError(
+            f"modality {spec.name!r} ({plugin()}): preprocess() failed on this input: {type(exc).__name__}: {exc}"
+        ) from exc
+    if not isinstance(condition, Condition):
+        raise PluginError(
+            f"modality {spec.name!r} ({plugin()}): preprocess() must return a Condition, got {type(condition).__name__}"
+        )
+    if spec.interface == "frame":
+        width = spec.input_dim(config)
+        value = condition.value
+        if value.dim() != 3 or value.shape[0] != 1 or value.shape[1] != horizon or value.shape[2] != width:
+            raise PluginError(
+                f"modality {spec.name!r} ({plugin()}): preprocess() returned value {list(value.shape)}, expected "
+                f"[1, {horizon}, {width}] ([batch, frames, input_dim]); the plugin's input_dim() says {width}"
+            )
+    if condition.value.is_floating_point() and not bool(torch.isfinite(condition.value).all()):
+        raise PluginError(f"modality {spec.name!r} ({plugin()}): preprocess() returned non-finite values")
+    return condition
+
+
 def window_condition(
     spec: ModalitySpec,
     config: ModalityConfig,
@@ -302,7 +345,7 @@ def window_condition(
         raw = active.inputs[name]
         if callable(raw) and not isinstance(raw, (str, Path)):
             raw = raw(context(offset_s))
-        return spec.preprocess(raw, config, horizon=horizon, fps=fps)
+        return _preprocess(spec, raw, config, horizon=horizon, fps=fps)
 
     template = spec.null_condition(config, 1, horizon)
     value, mask = template.value.clone(), template.mask.clone()
@@ -325,15 +368,15 @@ def window_condition(
         offset_s = offset_frames / fps
         raw = segment.inputs[name]
         if callable(raw) and not isinstance(raw, (str, Path)):
-            piece = spec.preprocess(raw(context(offset_s)), config, horizon=count, fps=fps)
+            piece = _preprocess(spec, raw(context(offset_s)), config, horizon=count, fps=fps)
             start_in_piece = 0
         else:
             anchored_input, positioned = window_input(raw, offset_s=offset_s, anchor_qpos=context(offset_s).anchor_qpos)
             if positioned:
-                piece = spec.preprocess(anchored_input, config, horizon=count, fps=fps)
+                piece = _preprocess(spec, anchored_input, config, horizon=count, fps=fps)
                 start_in_piece = 0
             else:
-                piece = spec.preprocess(anchored_input, config, horizon=offset_frames + count, fps=fps)
+                piece = _preprocess(spec, anchored_input, config, horizon=offset_frames + count, fps=fps)
                 start_in_piece = offset_frames
         if piece.mask.dim() != 2 or piece.value.dim() < 2:
             raise ConfigError(

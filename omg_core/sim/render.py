@@ -22,7 +22,6 @@ import contextlib
 import ctypes.util
 import importlib
 import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -396,12 +395,6 @@ def _encoder_for(suffix: str) -> None:
             ) from exc
 
 
-def _current_umask() -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return umask
-
-
 def write_frames(path: str | Path, frames: np.ndarray, fps: float) -> Path:
     """Write ``(N, H, W, 3)`` uint8 frames to ``path`` (.gif, .mp4, or .png = first frame), atomically."""
     path = Path(path)
@@ -415,10 +408,10 @@ def write_frames(path: str | Path, frames: np.ndarray, fps: float) -> Path:
     import imageio.v2 as imageio_v2
     import imageio.v3 as iio
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=suffix)
-    os.close(fd)
-    try:
+    from omg_core.fileio import atomic_path
+
+    with atomic_path(path) as staging:  # the encoders write by name: a temporary one, then moved over ``path``
+        tmp_name = str(staging)
         if suffix == ".png":
             iio.imwrite(tmp_name, frames[0], extension=".png")
         elif suffix == ".gif":
@@ -444,12 +437,6 @@ def write_frames(path: str | Path, frames: np.ndarray, fps: float) -> Path:
                     writer.append_data(frame)
             finally:
                 writer.close()
-        os.chmod(tmp_name, 0o666 & ~_current_umask())  # mkstemp creates 0600; match a normal file
-        os.replace(tmp_name, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp_name)
-        raise
     return path
 
 
