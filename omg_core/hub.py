@@ -46,6 +46,12 @@ def hub_kwargs(*, weights: bool = False) -> dict[str, Any]:
 def offline_hint() -> str:
     if downloads_allowed():
         return "from the Hugging Face hub; check the id, your network and your token"
+    forced = [name for name in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE") if _flag(name)]
+    if forced:
+        return (
+            f"offline ({forced[0]}=1): it is neither a local directory nor in the local Hugging Face cache; "
+            "unset it and pass --allow-download to fetch it, or point to a local directory"
+        )
     return (
         "offline: it is neither a local directory nor in the local Hugging Face cache. Pass --allow-download "
         f"(or set {ALLOW_DOWNLOAD_ENV}=1) to fetch it, or point to a local directory"

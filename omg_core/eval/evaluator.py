@@ -83,7 +83,6 @@ FORMAT_NAME = "omg-text-motion-evaluator"
 FORMAT_VERSION = 1
 NUM_BODIES = 30
 MOTION_INPUT_DIM = 3 * NUM_BODIES
-_TRUE_VALUES = {"1", "true", "yes", "on"}
 
 
 class EvaluatorConfig(BaseModel):
@@ -256,12 +255,6 @@ def samples_from_dataset(
 # ----------------------------------------------------------------------------- text backbone
 
 
-def _offline() -> bool:
-    return any(
-        os.environ.get(name, "").strip().lower() in _TRUE_VALUES for name in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
-    )
-
-
 class FrozenTextBackbone:
     """A frozen HF text encoder and its tokenizer, mean-pooled to one vector per caption (cached)."""
 
@@ -307,12 +300,18 @@ class FrozenTextBackbone:
 def load_text_backbone(
     encoder: str, max_length: int = 64, device: torch.device | str = "cpu"
 ) -> FrozenTextBackbone:
-    """Load ``encoder`` (hub id or local directory) frozen, in eval mode; offline when HF_HUB_OFFLINE=1."""
+    """Load ``encoder`` (hub id or local directory) frozen, in eval mode; safetensors weights only.
+
+    A hub id is looked up in the local cache only unless downloads are allowed (:mod:`omg_core.hub`).
+    """
+    from omg_core.hub import hub_kwargs, offline_hint, refuse_pickled_weights
+
     path = Path(os.path.expanduser(encoder))
     source = str(path.resolve()) if path.is_dir() else encoder
     if path.exists() and not path.is_dir():
         raise ConfigError(f"evaluator text encoder {encoder!r}: {path} is a file, expected a model directory")
-    kwargs: dict[str, Any] = {"local_files_only": True} if _offline() else {}
+    refuse_pickled_weights(path, "evaluator text encoder")
+    kwargs: dict[str, Any] = hub_kwargs()
     from transformers import (
         AutoConfig,
         AutoModel,
@@ -326,20 +325,18 @@ def load_text_backbone(
     try:
         hf_config = AutoConfig.from_pretrained(source, **kwargs)
         if hf_config.model_type in MODEL_FOR_TEXT_ENCODING_MAPPING_NAMES:
-            model = AutoModelForTextEncoding.from_pretrained(source, config=hf_config, **kwargs)  # T5: encoder only
+            model = AutoModelForTextEncoding.from_pretrained(  # T5: encoder only
+                source, config=hf_config, **hub_kwargs(weights=True)
+            )
         else:
-            model = AutoModel.from_pretrained(source, config=hf_config, **kwargs)
+            model = AutoModel.from_pretrained(source, config=hf_config, **hub_kwargs(weights=True))
             if getattr(model.config, "is_encoder_decoder", False):
                 model = model.get_encoder()
         tokenizer = AutoTokenizer.from_pretrained(source, **kwargs)
     except Exception as exc:  # OSError (missing files), ValueError (unknown type), hub / network errors
-        where = (
-            f"the directory {source}"
-            if path.is_dir()
-            else ("the local HF cache (HF_HUB_OFFLINE=1)" if _offline() else "the Hugging Face hub")
-        )
+        where = f"from the directory {source} (safetensors weights only)" if path.is_dir() else offline_hint()
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ConfigError(f"evaluator text encoder {encoder!r}: cannot load it from {where} ({reason})") from exc
+        raise ConfigError(f"evaluator text encoder {encoder!r}: cannot load it {where} ({reason})") from exc
     model.requires_grad_(False)
     model = model.to(device=torch.device(device), dtype=torch.float32).eval()
     return FrozenTextBackbone(source, model, tokenizer, max_length, torch.device(device))

@@ -31,8 +31,9 @@ class TextConfig(ModalityConfig):
         DEFAULT_TEXT_ENCODER,
         min_length=1,
         description=(
-            "Hugging Face hub id or local directory of the frozen encoder; its tokenizer is loaded from the same "
-            "place. With HF_HUB_OFFLINE=1 only local directories and already-cached hub snapshots are used."
+            "Hugging Face hub id, local directory or pkg://PACKAGE/DIR of the frozen encoder; its tokenizer is "
+            "loaded from the same place. Hub ids come from the local Hugging Face cache only, unless downloads are "
+            "allowed (omg --allow-download, OMG_ALLOW_DOWNLOAD=1); weights are read from safetensors files only."
         ),
     )
     max_length: int = Field(
