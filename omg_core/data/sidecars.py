@@ -34,7 +34,9 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from omg_core.errors import InputFileError, UntrustedFileError
 from omg_core.integrity import file_sha256  # re-exported: one hashing helper
+from omg_core.limits import load_npy, read_bytes
 from omg_core.data.errors import ClipRejected, SourceError
 from omg_core.data.records import AUDIO_DIM, HUMAN_DIM, AudioRef, TextSpan
 from omg_core.data.validate import check_frame_array
@@ -212,8 +214,8 @@ def _resolve(base: Path, relative: str, what: str, sidecar: Path) -> Path:
 
 def _load_npy(path: Path, what: str) -> np.ndarray:
     try:
-        array = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
+        array = load_npy(path, what)
+    except (InputFileError, UntrustedFileError) as exc:
         raise ClipRejected("unreadable", f"{path}: {what} is not a readable .npy array ({exc})", column=what) from exc
     if not isinstance(array, np.ndarray) or not np.issubdtype(array.dtype, np.floating):
         kind = array.dtype if isinstance(array, np.ndarray) else type(array).__name__
@@ -224,9 +226,9 @@ def _load_npy(path: Path, what: str) -> np.ndarray:
 def load_sidecar(path: Path, *, num_frames: int, fps: float, motion_source_fps: float) -> LoadedSidecar:
     """Read and check ``path`` for a clip of ``num_frames`` at ``fps`` (read from a file at ``motion_source_fps``)."""
     try:
-        spec = ClipSidecar.model_validate_json(path.read_bytes())
-    except OSError as exc:
-        raise ClipRejected("unreadable", f"{path}: cannot read sidecar: {exc.strerror or exc}") from exc
+        spec = ClipSidecar.model_validate_json(read_bytes(path, "clip sidecar", bound="json_bytes"))
+    except InputFileError as exc:
+        raise ClipRejected("unreadable", f"{path}: cannot read sidecar: {exc}") from exc
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "(top level)"

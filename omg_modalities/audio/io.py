@@ -42,11 +42,17 @@ def read_audio(path: str | os.PathLike, *, sample_rate: int | None = None) -> tu
     """
     import soundfile
 
+    from omg_core import limits
+    from omg_core.errors import InputFileError, LimitExceededError
+
     path = Path(path)
     if not path.exists():
         raise ConditionError(f"audio: {path}: no such file")
-    if not path.is_file():
-        raise ConditionError(f"audio: {path}: not a regular file")
+    try:  # devices, FIFOs (/dev/zero, /dev/stdin) and directories are refused before any read
+        limits.check("file_bytes", limits.regular_file(path, "audio"), f"audio: {path}")
+    except InputFileError as exc:
+        raise ConditionError(f"audio: {exc}") from None
+    max_seconds = limits.limit("audio_seconds")
     blocks: list[np.ndarray] = []
     try:
         with soundfile.SoundFile(path) as handle:
@@ -54,11 +60,17 @@ def read_audio(path: str | os.PathLike, *, sample_rate: int | None = None) -> tu
             channels = int(handle.channels)
             if not 1 <= channels <= MAX_CHANNELS:
                 raise ConditionError(f"audio: {path}: {channels} channels; expected 1..{MAX_CHANNELS}")
+            if rate <= 0:
+                raise ConditionError(f"audio: {path}: sample rate {rate} Hz")
+            if 0 < handle.frames < 2**62:  # the header's length, when it states one: checked before decoding
+                limits.check("audio_seconds", handle.frames / rate, f"audio: {path}")
             position = 0
             while True:
                 block = handle.read(_BLOCK_FRAMES, dtype="float32", always_2d=True)  # [n, channels]
                 if block.shape[0] == 0:
                     break
+                if (position + block.shape[0]) / rate > max_seconds:  # a header that understated the length
+                    limits.check("audio_seconds", (position + block.shape[0]) / rate, f"audio: {path}")
                 finite = np.isfinite(block)
                 if not finite.all():
                     sample, channel = np.unravel_index(int(np.argmin(finite)), block.shape)
@@ -69,7 +81,7 @@ def read_audio(path: str | os.PathLike, *, sample_rate: int | None = None) -> tu
                     )
                 blocks.append(block.mean(axis=1, dtype=np.float64).astype(np.float32))  # [n, channels] -> [n]
                 position += block.shape[0]
-    except ConditionError:
+    except (ConditionError, LimitExceededError):
         raise
     except (RuntimeError, TypeError, ValueError, OSError) as exc:  # soundfile.LibsndfileError is a RuntimeError
         raise _decode_error(path, exc) from exc

@@ -123,9 +123,12 @@ def file_features(path: str | os.PathLike, *, sample_rate: int | None = None, fp
 
 
 def _load_npy_features(path: Path) -> np.ndarray:
+    from omg_core.errors import InputFileError, UntrustedFileError
+    from omg_core.limits import load_npy
+
     try:
-        array = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
+        array = load_npy(path, "audio features .npy")
+    except (InputFileError, UntrustedFileError) as exc:
         raise ConditionError(f"audio: {path}: cannot read as a .npy features array ({exc})") from exc
     return validate_features(array, name=str(path))
 

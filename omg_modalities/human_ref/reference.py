@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -249,10 +248,12 @@ def y_up_to_z_up(points: np.ndarray) -> np.ndarray:
 
 
 def _load_npz(path: Path) -> dict[str, np.ndarray]:
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            return {key: archive[key] for key in archive.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+    from omg_core.errors import InputFileError, UntrustedFileError
+    from omg_core.limits import load_npz
+
+    try:  # bounded before anything is inflated (omg_core.limits); never unpickles
+        return load_npz(path, "human reference .npz")
+    except (InputFileError, UntrustedFileError) as exc:
         raise ConditionError(f"human_ref: {path}: unreadable .npz ({exc})") from None
 
 
@@ -324,9 +325,12 @@ def load_human_reference(
     suffix = path.suffix.lower()
     joint_names: tuple[str, ...] | None = None
     if suffix == ".npy":
+        from omg_core.errors import InputFileError, UntrustedFileError
+        from omg_core.limits import load_npy
+
         try:
-            points = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
+            points = load_npy(path, "human reference .npy")
+        except (InputFileError, UntrustedFileError) as exc:
             raise ConditionError(f"human_ref: {path}: unreadable .npy ({exc})") from None
         if fps is None:
             raise ConditionError(f"human_ref: {path}: a .npy file holds no frame rate; pass fps=")

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -293,10 +292,12 @@ class PicoKeypoints:
 
 
 def _load_npz(path: Path) -> dict[str, np.ndarray]:
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            return {key: archive[key] for key in archive.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+    from omg_core.errors import InputFileError, UntrustedFileError
+    from omg_core.limits import load_npz
+
+    try:  # bounded before anything is inflated (omg_core.limits); never unpickles
+        return load_npz(path, "Pico recording .npz")
+    except (InputFileError, UntrustedFileError) as exc:
         raise ConditionError(f"pico: {path}: unreadable .npz ({exc})") from None
 
 

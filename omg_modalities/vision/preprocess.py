@@ -88,13 +88,22 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     """(H, W, 3) uint8 RGB pixels of an image file (alpha dropped, palette / grey expanded)."""
     from PIL import Image, UnidentifiedImageError
 
+    from omg_core import limits
+    from omg_core.errors import InputFileError, LimitExceededError
+
     file = Path(path)
     if not file.is_file():
         raise ConditionError(f"vision input 'image': {file}: no such image file")
     try:
-        with Image.open(file) as image:
+        limits.check("file_bytes", limits.regular_file(file, "image"), str(file))
+        with Image.open(file) as image:  # reads the header only: the size is checked before decoding
+            limits.check_image(image.width, image.height, f"vision input 'image': {file}")
             return np.asarray(image.convert("RGB"), dtype=np.uint8).copy()
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
+    except LimitExceededError:
+        raise
+    except InputFileError as exc:
+        raise ConditionError(f"vision input 'image': {exc}") from None
+    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError, SyntaxError, EOFError) as exc:
         raise ConditionError(f"vision input 'image': {file}: cannot read as an image ({exc})") from exc
 
 
