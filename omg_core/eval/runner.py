@@ -53,7 +53,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from omg_core._version import __version__
 from omg_core.errors import ConfigError, MotionFormatError
@@ -300,8 +300,35 @@ def _window_lookup(dataset: Any) -> dict[tuple[str, int], int]:
 # ----------------------------------------------------------------------------- motion folders
 
 
+class _MotionSample(BaseModel):
+    model_config = ConfigDict(extra="allow", strict=True)
+
+    clip: str = Field(min_length=1)
+    start: int = Field(ge=0)
+    file: str = Field(min_length=1)
+
+
+class _MotionsManifest(BaseModel):
+    """``manifest.json`` of a motions folder (``omg-eval-manifest`` v1), as ``omg eval --out`` writes it."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    format: Literal["omg-eval-manifest"]
+    format_version: Literal[1]
+    omg_version: str | None = None
+    task: str | None = None
+    data: str | None = None
+    split: str | None = None
+    seed: int | None = Field(None, ge=0)
+    samples: list[_MotionSample] = Field(min_length=1)
+
+
 def read_motions_manifest(directory: str | os.PathLike) -> dict[str, Any]:
-    """The ``manifest.json`` of a motions folder, checked: ``samples`` with ``clip``, ``start`` and ``file`` each."""
+    """The ``manifest.json`` of a motions folder, validated strictly; every ``file`` must lie in the folder."""
+    from omg_core.data.manifest import validation_message
+    from omg_core.errors import OMGError, UntrustedFileError
+    from omg_core.limits import path_confined, read_json
+
     root = Path(directory)
     manifest_path = root / MANIFEST_NAME
     if not manifest_path.is_file():
@@ -310,17 +337,23 @@ def read_motions_manifest(directory: str | os.PathLike) -> dict[str, Any]:
             f"(clip, start) in a manifest, as `omg eval --out DIR` writes it (see docs/evaluation.md)"
         )
     try:
-        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{manifest_path}: unreadable JSON ({exc})") from exc
-    samples = manifest.get("samples") if isinstance(manifest, dict) else None
-    if not isinstance(samples, list) or not samples:
-        raise ConfigError(f"{manifest_path}: field 'samples' must be a non-empty list")
-    for position, sample in enumerate(samples):
-        if not isinstance(sample, dict) or not {"clip", "start", "file"} <= set(sample):
-            raise ConfigError(f"{manifest_path}: samples[{position}] needs 'clip', 'start' and 'file'")
-        if not sample["file"]:
-            raise ConfigError(f"{manifest_path}: samples[{position}] has no motion file")
+        manifest = read_json(manifest_path, "an omg-eval-manifest")
+    except OMGError as exc:
+        raise ConfigError(f"unreadable manifest: {exc}") from None
+    if isinstance(manifest, dict) and "format" not in manifest:
+        raise ConfigError(
+            f"{manifest_path}: no field 'format'; a motions manifest starts with \"format\": \"omg-eval-manifest\", "
+            '"format_version": 1 (write one with `omg eval --manifest-only --out DIR`)'
+        )
+    try:
+        _MotionsManifest.model_validate_json(json.dumps(manifest))
+    except ValidationError as exc:
+        raise ConfigError(f"{manifest_path}: invalid motions manifest: {validation_message(exc)}") from None
+    for position, sample in enumerate(manifest["samples"]):
+        try:
+            path_confined(sample["file"], root, f"samples[{position}].file")
+        except UntrustedFileError as exc:
+            raise ConfigError(f"{manifest_path}: {exc}") from None
     return manifest
 
 
