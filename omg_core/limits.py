@@ -93,7 +93,10 @@ def limit(name: str) -> float:
 
 def _format(value: float, unit: str) -> str:
     if unit == "bytes":
-        return f"{value / _MIB:.1f} MiB" if value >= _MIB else f"{int(value)} bytes"
+        for size, name in ((1 << 40, "TiB"), (1 << 30, "GiB"), (_MIB, "MiB")):
+            if value >= size:
+                return f"{value / size:.1f} {name}"
+        return f"{int(value)} bytes"
     if unit == "s":
         return f"{value:g} s"
     return f"{int(value) if float(value).is_integer() else value:g} {unit}"
