@@ -71,7 +71,7 @@ def test_usage_errors_are_one_line(tmp_path: Path, folder: Path, capsys: pytest.
     code, _, stderr = _run(capsys, ["data", "build", str(folder), "--out", str(tmp_path / "x"), "--segment", "words"])
     assert code == 2 and "invalid option segment.mode" in stderr
     code, _, stderr = _run(capsys, ["data", "build", str(tmp_path / "nothing"), "--out", str(tmp_path / "y")])
-    assert code == 2 and "no such file or directory" in stderr
+    assert code == 2 and "does not exist" in stderr
 
 
 def test_help_lists_the_commands(capsys: pytest.CaptureFixture[str]) -> None:

@@ -18,12 +18,29 @@ import sys
 import traceback
 
 import typer
+import typer.core
 
 from omg_core._version import __version__
 from omg_core.errors import OMGError, disk_full
 
+class _Interrupted(Exception):
+    """A KeyboardInterrupt raised inside a command (Ctrl-C, or a plugin's code), carried past typer.
+
+    Typer turns a KeyboardInterrupt into a silent exit status 130; omg says what happened.
+    """
+
+
+class _OMGGroup(typer.core.TyperGroup):
+    def invoke(self, ctx):  # noqa: ANN001, ANN201 - click's signature
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt as exc:
+            raise _Interrupted() from exc
+
+
 app = typer.Typer(
     name="omg",
+    cls=_OMGGroup,
     help="OMG: omni-modal humanoid motion generation for the Unitree G1.",
     no_args_is_help=True,
     add_completion=False,
@@ -114,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     except typer.Abort:  # click turns Ctrl-C during a prompt into Abort
         typer.secho("aborted", err=True)
         return EXIT_INTERRUPTED
-    except KeyboardInterrupt as exc:
+    except (KeyboardInterrupt, _Interrupted) as exc:
         _report(
             "interrupted: stopped before finishing; files omg writes are replaced atomically, so nothing is "
             "half-written (rerun the command to finish; train and data build resume)",

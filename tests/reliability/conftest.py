@@ -79,9 +79,9 @@ def assert_user_error(code: int, err: str, *needles: str, status: int = 2) -> No
 
 
 def omg_env(**extra: str) -> dict[str, str]:
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", **extra}
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
     env.pop("OMG_DEBUG", None)
-    return env
+    return {**env, **extra}
 
 
 def omg_command(*args: str) -> list[str]:
