@@ -99,7 +99,7 @@ def _format(value: float, unit: str) -> str:
         return f"{int(value)} bytes"
     if unit == "s":
         return f"{value:g} s"
-    return f"{int(value) if float(value).is_integer() else value:g} {unit}"
+    return f"{int(value)} {unit}" if float(value).is_integer() else f"{value:g} {unit}"
 
 
 def check(name: str, value: float, what: str) -> None:
