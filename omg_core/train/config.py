@@ -289,11 +289,16 @@ class TrainConfig(_Section):
 
 def load_config_file(path: str | Path) -> dict[str, Any]:
     """Read a YAML (.yaml/.yml), JSON (.json) or TOML (.toml) mapping; errors name the file."""
+    from omg_core.errors import InputFileError
+    from omg_core.limits import read_bytes
+
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read config file: {exc.strerror or exc}") from exc
+    try:  # bounded, regular files only (not /dev/zero)
+        text = read_bytes(path, "config file", bound="json_bytes").decode("utf-8")
+    except InputFileError as exc:
+        raise ConfigError(f"{path}: cannot read config file: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a UTF-8 text file (undecodable byte at offset {exc.start})") from None
     suffix = path.suffix.lower()
     try:
         if suffix in (".yaml", ".yml"):

@@ -321,7 +321,8 @@ def load_human_reference(
     if not (math.isfinite(unit_scale) and unit_scale > 0):
         raise ConditionError(f"human_ref: unit_scale must be finite and > 0, got {unit_scale}")
     if not path.is_file():
-        raise ConditionError(f"human_ref: {path}: no such file")
+        reason = "no such file" if not path.exists() else "not a regular file (a device, FIFO or folder)"
+        raise ConditionError(f"human_ref: {path}: {reason}")
     suffix = path.suffix.lower()
     joint_names: tuple[str, ...] | None = None
     if suffix == ".npy":

@@ -311,7 +311,8 @@ def load_pico_keypoints(path: str | Path, *, convention: Literal["omg", "openxr"
     if convention not in ("omg", "openxr"):
         raise ConditionError(f"pico: convention must be 'omg' or 'openxr', got {convention!r}")
     if not path.is_file():
-        raise ConditionError(f"pico: {path}: no such file")
+        reason = "no such file" if not path.exists() else "not a regular file (a device, FIFO or folder)"
+        raise ConditionError(f"pico: {path}: {reason}")
     if path.suffix.lower() != ".npz":
         raise ConditionError(f"pico: {path}: unsupported file type {path.suffix!r}; expected .npz")
     arrays = _load_npz(path)

@@ -92,7 +92,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     from omg_core.errors import InputFileError, LimitExceededError
 
     file = Path(path)
-    if not file.is_file():
+    if not file.exists():
         raise ConditionError(f"vision input 'image': {file}: no such image file")
     try:
         limits.check("file_bytes", limits.regular_file(file, "image"), str(file))
