@@ -200,8 +200,8 @@ def _npy_header(handle: IO[bytes], where: str) -> tuple[tuple[int, ...], np.dtyp
             shape, fortran, dtype = npy.read_array_header_2_0(handle, max_header_size=10_000)
         else:
             raise ValueError(f"unsupported .npy version {version}")
-    except (ValueError, EOFError, SyntaxError, TypeError, OverflowError) as exc:
-        raise InputFileError(f"{where}: not a readable .npy array ({exc})") from None
+    except Exception as exc:  # numpy's header parser raises ValueError, SyntaxError, tokenize.TokenError, ...
+        raise InputFileError(f"{where}: not a readable .npy array ({type(exc).__name__}: {exc})") from None
     if dtype.hasobject:
         raise UntrustedFileError(
             f"{where} cannot be loaded without pickle (dtype {dtype} holds Python objects); omg never unpickles"

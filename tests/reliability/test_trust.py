@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, assert_user_error, omg_env, tree_bytes
+from conftest import assert_user_error, omg_env, tree_bytes
 
 from omg_core.data.errors import DatasetError
 from omg_core.data.store import DatasetStore, file_record
@@ -171,8 +171,6 @@ def test_pickled_encoder_weights_are_never_loaded(pickled_encoder):
         load_frozen_encoder(str(pickled_encoder))
     with pytest.raises(UntrustedFileError, match="pytorch_model.bin"):
         load_text_backbone(str(pickled_encoder))
-    from transformers import BertModel
-
     state = torch.load(pickled_encoder / "pytorch_model.bin", weights_only=True)  # the user's one-time conversion
     from safetensors.torch import save_file
 
