@@ -80,7 +80,7 @@ def fuzz(work: Path, examples: int, memory_cap: float) -> dict[str, Any]:
         folder.mkdir(parents=True, exist_ok=True)
         path, load = target.setup(folder, dataset)
         seed = Path(path).read_bytes()
-        counts = {"examples": 0, "ok": 0, "error": 0, "crash": 0}
+        counts = {"examples": 0, "ok": 0, "error": 0, "same": 0, "crash": 0}
         crashes: list[str] = []
         begin, peak_before = time.perf_counter(), _peak_mib()
 
@@ -102,7 +102,7 @@ def fuzz(work: Path, examples: int, memory_cap: float) -> dict[str, Any]:
         results[name] = {**counts, "crashes": crashes, "seconds": round(time.perf_counter() - begin, 1),
                          "peak_rss_growth_mib": round(grew, 1), "within_memory_cap": grew < memory_cap}
         print(f"fuzz {name:26s} {counts} peak +{grew:.0f} MiB", flush=True)
-    total = {key: sum(r[key] for r in results.values()) for key in ("examples", "ok", "error", "crash")}
+    total = {key: sum(r[key] for r in results.values()) for key in ("examples", "ok", "error", "same", "crash")}
     return {"targets": results, "total": total, "memory_cap_mib": memory_cap}
 
 

@@ -90,6 +90,7 @@ def test_checkpoint_layout_matches_what_save_pretrained_writes(doc: str, tmp_pat
         pretrained.MODEL_WEIGHTS_NAME,
         pretrained.NORMALIZER_NAME,
         f"{pretrained.MODALITY_DIR}/<name>.safetensors",
+        "SHA256SUMS",
     }
     layout = section[section.index("CHECKPOINT/") : section.index("```", section.index("CHECKPOINT/"))]
     documented = {line.split()[0] for line in layout.splitlines()[1:] if line.strip()}

@@ -75,10 +75,10 @@ class CountsRecord(_Strict):
 
 
 class DatasetManifest(_Strict):
-    """``manifest.json`` of an ``omg-dataset`` (format version 1)."""
+    """``manifest.json`` of an ``omg-dataset``."""
 
     format: Literal["omg-dataset"]
-    format_version: Literal[1]
+    format_version: int = Field(ge=1)  # the supported version is checked first (DatasetStore.open), with advice
     omg_version: str
     created: str | None = None  # written by omg before 0.1 builds became byte-reproducible
     build_key: str
@@ -89,6 +89,7 @@ class DatasetManifest(_Strict):
     window: WindowRecord
     split: dict[str, Any]
     world_features: str | None = None
+    feature_codec: str | None = None  # the 125-D feature convention of the world shards (newer formats)
     num_shards: int = Field(ge=0)
     shard_kinds: list[ShardKind] = Field(min_length=2)
     report: dict[str, Any]

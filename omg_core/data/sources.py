@@ -68,7 +68,7 @@ def detect_source_format(path: Path) -> SourceFormat:
     path = Path(path)
     if not path.exists():
         raise SourceError(
-            f"source {path}: the folder (or file) does not exist; give a folder of g1-moves CSVs or qpos .npz "
+            f"source {path}: no such file or folder (it does not exist); give a folder of g1-moves CSVs or qpos .npz "
             "files, one such file, or a LeRobot v3 root"
         )
     if path.is_file():
@@ -119,7 +119,7 @@ class MotionFileSource:
             self._base = self.root
             self._files = _motion_files(self.root, suffix)
         else:
-            raise SourceError(f"source {root}: the folder (or file) does not exist")
+            raise SourceError(f"source {root}: no such file or folder (it does not exist)")
         if not self._files:
             raise SourceError(f"{root}: no {suffix} files for format {format}")
         self.name = self._base.name

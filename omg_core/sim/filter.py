@@ -487,10 +487,16 @@ def _write_executed(
     executed = [n for n in numbers if "qpos" in outcomes[n]]
     weight_n = float(outcomes[executed[0]]["weight_n"])
     total = int(sum(outcomes[n]["qpos"].shape[0] for n in executed))
-    qpos = np.lib.format.open_memmap(folder / _QPOS_FILE, mode="w+", dtype=np.float32, shape=(total, 36))
-    wrench = None
-    if config.root_assist is not None:
-        wrench = np.lib.format.open_memmap(folder / _WRENCH_FILE, mode="w+", dtype=np.float32, shape=(total, 6))
+    from omg_core.fileio import preallocate
+
+    def mapped(name: str, channels: int) -> np.ndarray:
+        array = np.lib.format.open_memmap(folder / name, mode="w+", dtype=np.float32, shape=(total, channels))
+        with open(folder / name, "r+b") as handle:  # a full disk fails here, not as SIGBUS on a mapped page
+            preallocate(handle.fileno(), array.offset + array.nbytes, folder / name)
+        return array
+
+    qpos = mapped(_QPOS_FILE, 36)
+    wrench = mapped(_WRENCH_FILE, 6) if config.root_assist is not None else None
     entries, row = [], 0
     for number in executed:
         outcome, verdict = outcomes[number], verdicts[number]

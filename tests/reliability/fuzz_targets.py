@@ -283,9 +283,14 @@ def fuzz_environment() -> Iterator[None]:
 
 
 def check_one(path: Path, seed: bytes, load: Callable[[], Any], data: bytes) -> str:
-    """Write ``data`` to ``path``, load it: "ok" or "error" (an OMGError); anything else propagates."""
+    """Write ``data`` to ``path``, load it: "ok" or "error" (an OMGError), "same" for a no-op mutation.
+
+    Any other exception propagates: that is a bug.
+    """
     from omg_core.errors import OMGError
 
+    if data == seed:
+        return "same"
     path.write_bytes(data)
     try:
         load()

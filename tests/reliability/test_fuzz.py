@@ -41,7 +41,7 @@ def test_mutated_inputs_load_or_fail_with_an_omg_error(name, tmp_path_factory, r
     path, load = TARGETS[name].setup(work, rel_dataset)
     seed = Path(path).read_bytes()
     load()  # the seed itself loads
-    outcomes = {"ok": 0, "error": 0}
+    outcomes = {"ok": 0, "error": 0, "same": 0}
 
     @settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
               suppress_health_check=list(HealthCheck))
