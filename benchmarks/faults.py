@@ -265,7 +265,8 @@ def race(work: Path) -> dict[str, Any]:
     writer = (
         "import sys, numpy as np\nfrom omg_core.motion.io import Motion, save_motion\n"
         "q = np.tile(np.r_[0,0,0.8,1,0,0,0,np.zeros(29)].astype('f4'), (3000, 1))\n"
-        "for i in range(40): save_motion(sys.argv[1], Motion(q + np.float32(sys.argv[2]), 30.0))\n"
+        "q[:, 0] = float(sys.argv[2])\n"
+        "for i in range(40): save_motion(sys.argv[1], Motion(q, 30.0))\n"
     )
     path = work / "shared.npz"
     writers = [subprocess.Popen([sys.executable, "-c", writer, str(path), str(k)], env=env()) for k in (1, 2)]
@@ -273,9 +274,20 @@ def race(work: Path) -> dict[str, Any]:
     from omg_core.motion.io import load_motion
 
     motion = load_motion(path, fps=None)
-    results["two writers of one MOTION.npz"] = {"rcs": codes, "whole": motion.num_frames == 3000}
+    results["two writers of one MOTION.npz"] = {"rcs": codes, "whole": motion.num_frames == 3000,
+                                                "one writer's version": float(motion.qpos[0, 0]) in (1.0, 2.0)}
     print(f"race {results}", flush=True)
     return results
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -290,10 +302,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    results: dict[str, Any] = {"machine": {"cpu": platform.processor() or platform.machine(),
-                                           "cpus": os.cpu_count(), "python": platform.python_version()}}
+    results: dict[str, Any] = {}
     if args.json.is_file():
         results.update(json.loads(args.json.read_text()))
+    results["machine"] = {"cpu": _cpu_model(), "cpus": os.cpu_count(), "python": platform.python_version()}
     with tempfile.TemporaryDirectory(prefix="omg-faults-") as tmp:
         work = Path(tmp)
         steps = ["fuzz", "kill", "bomb", "disk", "race"] if args.what == "all" else [args.what]

@@ -44,7 +44,13 @@ def parse_command(command: str) -> None:
     ctx = root.context_class(root, info_name="omg", resilient_parsing=False)
     cmd = root
     name = "omg"
-    while hasattr(cmd, "list_commands") and args and not args[0].startswith("-"):
+    while hasattr(cmd, "list_commands") and args:
+        if args[0].startswith("-"):  # a group's own flag before its sub-command (omg --allow-download generate)
+            flags = {o for p in cmd.params if getattr(p, "is_flag", False) and not p.is_eager for o in p.opts}
+            if args[0] not in flags:
+                break
+            args = args[1:]
+            continue
         sub = cmd.get_command(ctx, args[0])
         if sub is None:
             raise AssertionError(f"{command!r}: {ctx.command_path} has no sub-command {args[0]!r}")

@@ -121,14 +121,19 @@ def optimizer_state_to_flat(state_dict: dict[str, Any]) -> tuple[dict[str, Tenso
 
 
 def optimizer_state_from_flat(tensors: dict[str, Tensor], meta: dict[str, Any]) -> dict[str, Any]:
-    """The inverse of :func:`optimizer_state_to_flat`."""
+    """The inverse of :func:`optimizer_state_to_flat`; :class:`CheckpointError` for keys it did not write."""
     state: dict[int, dict[str, Any]] = {}
-    for key, value in tensors.items():
-        _, index, name = key.split(".", 2)
-        state.setdefault(int(index), {})[name] = value
-    for index, entry in meta.get("scalars", {}).items():
-        state.setdefault(int(index), {}).update(_from_json(entry))
-    return {"state": state, "param_groups": _from_json(meta["param_groups"])}
+    try:
+        for key, value in tensors.items():
+            prefix, index, name = key.split(".", 2)
+            if prefix != "state":
+                raise ValueError(f"tensor {key!r} is not 'state.<index>.<name>'")
+            state.setdefault(int(index), {})[name] = value
+        for index, entry in meta.get("scalars", {}).items():
+            state.setdefault(int(index), {}).update(_from_json(entry))
+        return {"state": state, "param_groups": _from_json(meta["param_groups"])}
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise CheckpointError(f"malformed optimizer state in the checkpoint ({type(exc).__name__}: {exc})") from None
 
 
 # --------------------------------------------------------------------------- RNG
@@ -344,12 +349,17 @@ def load_training_checkpoint(path: str | os.PathLike) -> TrainingCheckpoint:
         if not ema_path.is_file():
             raise CheckpointError(f"{path}: state.json says has_ema but {EMA_NAME} is missing")
         ema = _load_safetensors(ema_path)
-    return TrainingCheckpoint(
+    checkpoint = TrainingCheckpoint(
         path=path,
         state=_from_json(state),
         optimizer_tensors=_load_safetensors(optimizer_path),
         ema_tensors=ema,
     )
+    try:
+        checkpoint.optimizer_state_dict()  # malformed optimizer state is damage too: found here, before resuming
+    except CheckpointError as exc:
+        raise CheckpointError(f"{optimizer_path}: {exc}") from None
+    return checkpoint
 
 
 def load_latest_good_checkpoint(
