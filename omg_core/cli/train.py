@@ -97,10 +97,15 @@ def _build_config(
         from omg_core.limits import read_json
 
         data = read_json(saved, "the run's training config")
-        if not isinstance(data, dict):
-            from omg_core.errors import ConfigError
+        from pydantic import ValidationError
 
-            raise ConfigError(f"{saved}: expected a JSON object (the run's TrainConfig)")
+        from omg_core.data.manifest import validation_message
+        from omg_core.errors import ConfigError
+
+        try:  # omg wrote this file: it must validate strictly (types exact, no unknown fields)
+            TrainConfig.model_validate_json(json.dumps(data), strict=True)
+        except ValidationError as exc:
+            raise ConfigError(f"{saved}: invalid run config: {validation_message(exc)}") from None
     if config_file is not None:
         data = _merge(data, load_config_file(config_file))
     if modalities is not None:

@@ -338,3 +338,13 @@ def test_an_internal_error_is_one_line_with_status_1(cli, monkeypatch, tmp_path)
     assert data_cli is not None
     code, _, err = cli("data", "info", tmp_path)
     assert_user_error(code, err, "internal error (ZeroDivisionError: a bug)", "OMG_DEBUG=1", status=1)
+
+
+def test_a_run_config_edited_to_the_wrong_type_is_refused_on_resume(cli, rel_dataset, tmp_path):
+    run = tmp_path / "run"
+    assert cli("train", "--data", rel_dataset, "--out", run, *TRAIN_ARGS, "--steps", "2")[0] == 0
+    saved = json.loads((run / "train_config.json").read_text())
+    saved["batch_size"] = "4"  # lax parsing would take it; omg wrote an int
+    (run / "train_config.json").write_text(json.dumps(saved))
+    code, _, err = cli("train", "--out", run, "--resume", "--steps", "4")
+    assert_user_error(code, err, "train_config.json", "invalid run config", "field 'batch_size'")
