@@ -135,6 +135,17 @@ def parse_manifest(path: Path, raw: Any) -> DatasetManifest:
         raise DatasetError(f"{path}: field 'format' is not 'omg-dataset': not an OMG dataset")
     if raw.get("complete") is not True:
         raise DatasetIncompleteError(f"{path}: the manifest does not mark the dataset complete")
+    files = raw.get("files")
+    if isinstance(files, dict):
+        import re
+
+        strange = [name for name in files if not isinstance(name, str) or not re.match(FILE_NAME_PATTERN, name)]
+        if strange:
+            raise DatasetError(
+                f"{path}: invalid dataset manifest: field 'files' names {str(strange[0])[:200]!r}, which is not a "
+                "file of a dataset (clips.json, segments.npy, captions.json, report.json, normalizer.safetensors or "
+                "shards/KIND-NNNNN.npy, inside the dataset folder)"
+            )
     try:
         manifest = DatasetManifest.model_validate_json(json.dumps(raw, allow_nan=True))
     except ValidationError as exc:
