@@ -280,6 +280,31 @@ def race(work: Path) -> dict[str, Any]:
     return results
 
 
+def as_result(details: dict[str, Any]) -> dict[str, Any]:
+    """The benchmarks/results schema (see plot_results.py): one row per fuzz target and kill scenario."""
+    import datetime
+
+    rows = []
+    for name, target in sorted(details.get("fuzz", {}).get("targets", {}).items()):
+        rows.append([f"fuzz {name}", target["examples"], target["examples"] - target["crash"], target["crash"]])
+    for scenario in details.get("kill", {}).get("scenarios", []):
+        failures = len(scenario["problems"]) + scenario["bytes_lost"]
+        rows.append([f"kill -9 {scenario['scenario']}", scenario["kills"], scenario["survived"], failures])
+    return {
+        "benchmark": "faults",
+        "title": "Fault injection: byte-mutated inputs per loader and kill -9 per command (handled = omg error or ok)",
+        "command": "nice -n 10 python benchmarks/faults.py all --examples 400 --kills 10",
+        "date": datetime.date.today().isoformat(),
+        "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "shared": True,
+                    "python": platform.python_version()},
+        "source": "docs/reliability.md#figures",
+        "columns": ["check", "trials", "handled", "failures"],
+        "rows": rows,
+        "plot": {"kind": "barh", "label": "check", "values": ["trials", "handled"], "unit": "inputs / kills"},
+        "details": details,
+    }
+
+
 def _cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -304,8 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     results: dict[str, Any] = {}
     if args.json.is_file():
-        results.update(json.loads(args.json.read_text()))
-    results["machine"] = {"cpu": _cpu_model(), "cpus": os.cpu_count(), "python": platform.python_version()}
+        results.update(json.loads(args.json.read_text()).get("details", {}))
     with tempfile.TemporaryDirectory(prefix="omg-faults-") as tmp:
         work = Path(tmp)
         steps = ["fuzz", "kill", "bomb", "disk", "race"] if args.what == "all" else [args.what]
@@ -323,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
                 results["race"] = race(work)
             results[step]["wall_seconds"] = round(time.perf_counter() - begin, 1)
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(results, indent=1) + "\n")
+    args.json.write_text(json.dumps(as_result(results), indent=1) + "\n")
     print(f"wrote {args.json}")
     return 0
 

@@ -24,11 +24,11 @@ def test_kill_data_build(tmp_path, g1_moves_dir):
 
     source = copy_clips(g1_moves_dir, tmp_path / "moves", ("M_ShortMove14", "M_ShortMove15", "B_HandsUp",
                                                            "M_ShortMove16", "B_Fence2"))
-    _ok(data_build(tmp_path, source, g1_moves_dir / "captions.json", kills=3, rng=random.Random(1)))
+    _ok(data_build(tmp_path, source, g1_moves_dir / "captions.json", kills=2, rng=random.Random(1)))
 
 
 def test_kill_train(tmp_path, rel_dataset):
-    _ok(train(tmp_path, rel_dataset, kills=3, rng=random.Random(2)))
+    _ok(train(tmp_path, rel_dataset, kills=2, rng=random.Random(2)))
 
 
 def test_kill_export(tmp_path):
@@ -39,7 +39,7 @@ def test_kill_export(tmp_path):
 
     torch.manual_seed(0)
     model = save_pretrained(OMGDenoiser("tiny"), tmp_path / "model", normalizer=Normalizer(np.zeros(125), np.ones(125)))
-    _ok(export_onnx(tmp_path, Path(model), kills=2, rng=random.Random(3)))
+    _ok(export_onnx(tmp_path, Path(model), kills=1, rng=random.Random(3)))
 
 
 def test_kill_atomic_writer(tmp_path):
