@@ -51,8 +51,10 @@ def onnx(
     onnx extra.
     """
     from omg_core.errors import ConfigError
+    from omg_core.fileio import check_output_file
     from omg_core.runtime.export import export_pretrained_onnx
 
+    check_output_file(out, what="--out", suffixes=(".onnx",))
     if abi == "official":
         from omg_core.model.pretrained import load_pretrained
         from omg_core.official.onnx import export_official_onnx

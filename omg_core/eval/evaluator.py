@@ -42,8 +42,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -85,7 +83,6 @@ FORMAT_NAME = "omg-text-motion-evaluator"
 FORMAT_VERSION = 1
 NUM_BODIES = 30
 MOTION_INPUT_DIM = 3 * NUM_BODIES
-_TRUE_VALUES = {"1", "true", "yes", "on"}
 
 
 class EvaluatorConfig(BaseModel):
@@ -258,12 +255,6 @@ def samples_from_dataset(
 # ----------------------------------------------------------------------------- text backbone
 
 
-def _offline() -> bool:
-    return any(
-        os.environ.get(name, "").strip().lower() in _TRUE_VALUES for name in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
-    )
-
-
 class FrozenTextBackbone:
     """A frozen HF text encoder and its tokenizer, mean-pooled to one vector per caption (cached)."""
 
@@ -309,12 +300,18 @@ class FrozenTextBackbone:
 def load_text_backbone(
     encoder: str, max_length: int = 64, device: torch.device | str = "cpu"
 ) -> FrozenTextBackbone:
-    """Load ``encoder`` (hub id or local directory) frozen, in eval mode; offline when HF_HUB_OFFLINE=1."""
+    """Load ``encoder`` (hub id or local directory) frozen, in eval mode; safetensors weights only.
+
+    A hub id is looked up in the local cache only unless downloads are allowed (:mod:`omg_core.hub`).
+    """
+    from omg_core.hub import hub_kwargs, offline_hint, refuse_pickled_weights
+
     path = Path(os.path.expanduser(encoder))
     source = str(path.resolve()) if path.is_dir() else encoder
     if path.exists() and not path.is_dir():
         raise ConfigError(f"evaluator text encoder {encoder!r}: {path} is a file, expected a model directory")
-    kwargs: dict[str, Any] = {"local_files_only": True} if _offline() else {}
+    refuse_pickled_weights(path, "evaluator text encoder")
+    kwargs: dict[str, Any] = hub_kwargs()
     from transformers import (
         AutoConfig,
         AutoModel,
@@ -328,20 +325,18 @@ def load_text_backbone(
     try:
         hf_config = AutoConfig.from_pretrained(source, **kwargs)
         if hf_config.model_type in MODEL_FOR_TEXT_ENCODING_MAPPING_NAMES:
-            model = AutoModelForTextEncoding.from_pretrained(source, config=hf_config, **kwargs)  # T5: encoder only
+            model = AutoModelForTextEncoding.from_pretrained(  # T5: encoder only
+                source, config=hf_config, **hub_kwargs(weights=True)
+            )
         else:
-            model = AutoModel.from_pretrained(source, config=hf_config, **kwargs)
+            model = AutoModel.from_pretrained(source, config=hf_config, **hub_kwargs(weights=True))
             if getattr(model.config, "is_encoder_decoder", False):
                 model = model.get_encoder()
         tokenizer = AutoTokenizer.from_pretrained(source, **kwargs)
     except Exception as exc:  # OSError (missing files), ValueError (unknown type), hub / network errors
-        where = (
-            f"the directory {source}"
-            if path.is_dir()
-            else ("the local HF cache (HF_HUB_OFFLINE=1)" if _offline() else "the Hugging Face hub")
-        )
+        where = f"from the directory {source} (safetensors weights only)" if path.is_dir() else offline_hint()
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ConfigError(f"evaluator text encoder {encoder!r}: cannot load it from {where} ({reason})") from exc
+        raise ConfigError(f"evaluator text encoder {encoder!r}: cannot load it {where} ({reason})") from exc
     model.requires_grad_(False)
     model = model.to(device=torch.device(device), dtype=torch.float32).eval()
     return FrozenTextBackbone(source, model, tokenizer, max_length, torch.device(device))
@@ -520,8 +515,6 @@ class TextMotionEvaluator(nn.Module):
 
     def save_pretrained(self, directory: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
         """Write ``config.json`` + ``model.safetensors`` into ``directory`` atomically (staged, then renamed)."""
-        from safetensors.torch import save_file
-
         target = Path(directory)
         target.parent.mkdir(parents=True, exist_ok=True)
         payload = {
@@ -532,23 +525,12 @@ class TextMotionEvaluator(nn.Module):
             "text_width": self._text.width,
             "metadata": metadata or {},
         }
-        staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
-        try:
-            (staging / EVALUATOR_CONFIG_NAME).write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")
+        from omg_core.fileio import save_safetensors, staged_directory, write_text_atomic
+
+        with staged_directory(target, is_ours=lambda path: (path / EVALUATOR_CONFIG_NAME).is_file()) as staging:
+            write_text_atomic(staging / EVALUATOR_CONFIG_NAME, json.dumps(payload, indent=2, allow_nan=False) + "\n")
             state = {key: value.detach().cpu().contiguous().clone() for key, value in self.state_dict().items()}
-            save_file(state, str(staging / EVALUATOR_WEIGHTS_NAME), metadata={"omg_version": __version__})
-            if target.exists():
-                if not (target / EVALUATOR_CONFIG_NAME).exists() and any(target.iterdir()):
-                    raise CheckpointError(f"{target}: exists and is not an evaluator directory; refusing to replace it")
-                retired = target.with_name(f".{target.name}.old-{os.getpid()}")
-                os.replace(target, retired)
-                os.replace(staging, target)
-                shutil.rmtree(retired, ignore_errors=True)
-            else:
-                os.replace(staging, target)
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
-            raise
+            save_safetensors(state, staging / EVALUATOR_WEIGHTS_NAME, {"omg_version": __version__})
         return target
 
     @classmethod

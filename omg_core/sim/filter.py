@@ -378,10 +378,16 @@ def filter_dataset(
 
     config = config or FilterConfig()
     dataset, out = Path(dataset), Path(out)
-    if out.exists() and not overwrite:
-        raise FilterError(f"{out}: already exists (pass overwrite / --overwrite to replace it)")
     if out.resolve() == dataset.resolve():
         raise FilterError(f"{out}: the output must differ from the input dataset")
+    from omg_core.data.errors import DatasetOverwriteError
+    from omg_core.data.store import is_dataset_dir
+    from omg_core.fileio import check_replaceable
+
+    # before any clip runs: --overwrite replaces only a dataset omg built, never the input
+    check_replaceable(
+        out, overwrite=overwrite, is_ours=is_dataset_dir, inputs=[dataset], what="dataset", error=DatasetOverwriteError
+    )
     store = DatasetStore.open(dataset)
     robot = str(G1.load(config.robot).mjcf_path)  # fail here, not in every worker, on a bad --robot
     if config.tracker not in available_trackers():
@@ -481,10 +487,16 @@ def _write_executed(
     executed = [n for n in numbers if "qpos" in outcomes[n]]
     weight_n = float(outcomes[executed[0]]["weight_n"])
     total = int(sum(outcomes[n]["qpos"].shape[0] for n in executed))
-    qpos = np.lib.format.open_memmap(folder / _QPOS_FILE, mode="w+", dtype=np.float32, shape=(total, 36))
-    wrench = None
-    if config.root_assist is not None:
-        wrench = np.lib.format.open_memmap(folder / _WRENCH_FILE, mode="w+", dtype=np.float32, shape=(total, 6))
+    from omg_core.fileio import preallocate
+
+    def mapped(name: str, channels: int) -> np.ndarray:
+        array = np.lib.format.open_memmap(folder / name, mode="w+", dtype=np.float32, shape=(total, channels))
+        with open(folder / name, "r+b") as handle:  # a full disk fails here, not as SIGBUS on a mapped page
+            preallocate(handle.fileno(), array.offset + array.nbytes, folder / name)
+        return array
+
+    qpos = mapped(_QPOS_FILE, 36)
+    wrench = mapped(_WRENCH_FILE, 6) if config.root_assist is not None else None
     entries, row = [], 0
     for number in executed:
         outcome, verdict = outcomes[number], verdicts[number]

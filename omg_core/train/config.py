@@ -137,9 +137,9 @@ class DataConfig(_Section):
     fraction: float = Field(
         1.0, gt=0, le=1, description="Keep this fraction of the training slices (paper's slicing, fixed seed)."
     )
-    fraction_seed: int = Field(0, description="Seed of the fraction shuffle.")
+    fraction_seed: int = Field(0, ge=0, lt=2**64, description="Seed of the fraction shuffle.")
     num_workers: int = Field(0, ge=0, description="DataLoader worker processes.")
-    caption_seed: int = Field(0, description="Seed of the per-(epoch, window) caption choice.")
+    caption_seed: int = Field(0, ge=0, lt=2**64, description="Seed of the per-(epoch, window) caption choice.")
 
 
 class FinetuneConfig(_Section):
@@ -179,7 +179,7 @@ class TrainConfig(_Section):
         "Gaussian noise of a std drawn uniformly from [0, history_noise] (0: off, the paper). Makes the model "
         "robust to its own slightly-off history when it replans; validation always sees clean history.",
     )
-    seed: int = Field(0, description="Seed of initialization, data order, noise, timesteps and dropout.")
+    seed: int = Field(0, ge=0, lt=2**64, description="Seed of initialization, data order, noise, timesteps and dropout.")
     device: str = Field("auto", description="auto (cuda:LOCAL_RANK if available, else cpu), cpu, cuda, cuda:N.")
     num_threads: int | None = Field(
         None, ge=1, description="torch intra-op threads per process (None: torch's default, or OMP_NUM_THREADS)."
@@ -289,11 +289,16 @@ class TrainConfig(_Section):
 
 def load_config_file(path: str | Path) -> dict[str, Any]:
     """Read a YAML (.yaml/.yml), JSON (.json) or TOML (.toml) mapping; errors name the file."""
+    from omg_core.errors import InputFileError
+    from omg_core.limits import read_bytes
+
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read config file: {exc.strerror or exc}") from exc
+    try:  # bounded, regular files only (not /dev/zero)
+        text = read_bytes(path, "config file", bound="json_bytes").decode("utf-8")
+    except InputFileError as exc:
+        raise ConfigError(f"{path}: cannot read config file: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a UTF-8 text file (undecodable byte at offset {exc.start})") from None
     suffix = path.suffix.lower()
     try:
         if suffix in (".yaml", ".yml"):
