@@ -153,6 +153,45 @@ class Timeline:
         return cls([Segment(0.0, None, inputs)] if inputs else [])
 
     @classmethod
+    def from_condition_sequence(
+        cls,
+        sequence: str | Any,
+        *,
+        modalities: Sequence[str] | None = None,
+        fps: float = 30.0,
+        frames_per_chunk: int = 60,
+        audio_step_frames: int | None = None,
+        audio_type: str = "audio",
+        base_dir: str | Path | None = None,
+    ) -> Timeline:
+        """A timeline from the official condition-sequence syntax (``"text[2]: walk | audio: a.wav"``).
+
+        Chunk ``i`` becomes the segment ``[i, i + 1)`` plans (``frames_per_chunk`` frames at ``fps``);
+        see :mod:`omg_core.runtime.condition_sequence`. ``sequence`` may also be a loaded
+        ``ConditionSequence``. modalities: the model's (audio / human-reference chunks are refused
+        when it has none); None accepts every chunk.
+        """
+        from omg_core.runtime.condition_sequence import (
+            OFFICIAL_MODALITIES,
+            ConditionSequence,
+            load_condition_sequence,
+        )
+
+        if not isinstance(sequence, ConditionSequence):
+            have = None if modalities is None else set(modalities)
+            sequence = load_condition_sequence(
+                sequence,
+                use_audio=have is None or OFFICIAL_MODALITIES["audio"] in have,
+                use_human_motion=have is None or OFFICIAL_MODALITIES["humanref"] in have,
+                target_fps=fps,
+                num_frames_per_chunk=frames_per_chunk,
+                audio_step_frames=audio_step_frames,
+                audio_type=audio_type,
+                base_dir=base_dir,
+            )
+        return cls(sequence.segments())
+
+    @classmethod
     def coerce(cls, value: Timeline | Mapping[str, Any] | Sequence[SegmentLike] | None) -> Timeline:
         """A Timeline from a Timeline, a ``{modality: raw}`` mapping (constant), segments, or None (empty)."""
         if value is None:
