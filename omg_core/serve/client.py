@@ -67,6 +67,7 @@ class PlanClient:
         self.last_plan_id: int | None = None
         self.lost_plan_ids: list[int] = []
         self.plans_received = 0
+        self._pending: tuple[RobotStateRequest, float] | None = None
         self._context = self._zmq.Context()
         self._socket = self._open()
 
@@ -81,7 +82,31 @@ class PlanClient:
     def reconnect(self) -> None:
         """Drop the connection and open a new one (same session)."""
         self._socket.close(0)
+        self._pending = None
         self._socket = self._open()
+
+    def build(
+        self,
+        qpos_36_history: np.ndarray,
+        *,
+        history_fps: float,
+        tracker_frame: int,
+        buffer_remaining_frames: int = 0,
+        prompt: str | None = None,
+        metadata: Mapping[str, Any] | None = None,
+        request_id: str | None = None,
+    ) -> RobotStateRequest:
+        """A request from this client (its session id and ``last_plan_id`` filled in)."""
+        return RobotStateRequest(
+            qpos_36_history=qpos_36_history,
+            history_fps=history_fps,
+            tracker_frame=tracker_frame,
+            buffer_remaining_frames=buffer_remaining_frames,
+            request_id=request_id,
+            last_plan_id=self.last_plan_id,
+            prompt=prompt,
+            metadata={"condition_session_id": self.session, **dict(metadata or {})},
+        )
 
     def request(
         self,
@@ -96,37 +121,50 @@ class PlanClient:
         request_id: str | None = None,
     ) -> MotionPlanChunk:
         """Send one ``robot_state_request`` and return the plan; raises PlanTimeout or PlanServerError."""
-        meta = {"condition_session_id": self.session, **dict(metadata or {})}
-        request = RobotStateRequest(
-            qpos_36_history=qpos_36_history,
+        request = self.build(
+            qpos_36_history,
             history_fps=history_fps,
             tracker_frame=tracker_frame,
             buffer_remaining_frames=buffer_remaining_frames,
-            request_id=request_id,
-            last_plan_id=self.last_plan_id,
             prompt=prompt,
-            metadata=meta,
+            metadata=metadata,
+            request_id=request_id,
         )
         return self.send(request, timeout_s=timeout_s)
 
     def send(self, request: RobotStateRequest, *, timeout_s: float | None = None) -> MotionPlanChunk:
-        """Send a prepared request; the reply must carry its ``request_id``."""
+        """Send a prepared request and wait for its plan (the reply must carry its ``request_id``)."""
         timeout = self.timeout_s if timeout_s is None else float(timeout_s)
-        sent = time.perf_counter()
+        self.begin(request)
+        plan = self.poll(timeout_s=timeout)
+        if plan is None:
+            self._pending = None
+            raise PlanTimeout(f"no plan from {self.connect} within {timeout:g} s (request {request.request_id})")
+        return plan
+
+    def begin(self, request: RobotStateRequest) -> None:
+        """Send ``request`` without waiting; collect the plan with :meth:`poll` (a newer begin abandons it)."""
+        self._pending = (request, time.perf_counter())
         self._socket.send_multipart(list(request.to_message()))
-        deadline = sent + timeout
-        while True:
-            remaining_ms = int(max(0.0, deadline - time.perf_counter()) * 1000)
-            if not self._socket.poll(remaining_ms, self._zmq.POLLIN):
-                raise PlanTimeout(f"no plan from {self.connect} within {timeout:g} s (request {request.request_id})")
-            frames = self._socket.recv_multipart()
-            plan = decode_reply(frames, self.limits)  # raises PlanServerError for an error reply
-            if plan.request_id != request.request_id:
-                raise ProtocolError(f"Plan response request_id mismatch: {plan.request_id} != {request.request_id}")
-            break
-        received = time.perf_counter()
+
+    @property
+    def pending(self) -> RobotStateRequest | None:
+        return None if self._pending is None else self._pending[0]
+
+    def poll(self, *, timeout_s: float = 0.0) -> MotionPlanChunk | None:
+        """The plan of the pending request if it arrives within ``timeout_s`` (None otherwise)."""
+        if self._pending is None:
+            raise ProtocolError("PlanClient.poll: no request is pending")
+        request, sent = self._pending
+        if not self._socket.poll(int(max(0.0, timeout_s) * 1000), self._zmq.POLLIN):
+            return None
+        frames = self._socket.recv_multipart()
+        self._pending = None
+        plan = decode_reply(frames, self.limits)  # raises PlanServerError for an error reply
+        if plan.request_id != request.request_id:
+            raise ProtocolError(f"Plan response request_id mismatch: {plan.request_id} != {request.request_id}")
         transport = plan.metadata.setdefault("realtime_transport", {})
-        transport["client_request_total_ms"] = (received - sent) * 1000.0
+        transport["client_request_total_ms"] = (time.perf_counter() - sent) * 1000.0
         self._note(plan)
         return plan
 
