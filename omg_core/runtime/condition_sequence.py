@@ -44,6 +44,7 @@ import numpy as np
 from omg_core.errors import ConfigError, OMGError
 
 __all__ = [
+    "generate_timeline",
     "OFFICIAL_MODALITIES",
     "ConditionChunk",
     "ConditionSequence",
@@ -531,4 +532,83 @@ def load_condition_sequence(
         audio_step_frames=step,
         audio_type=mode,
         parsed=parsed,
+    )
+
+
+def generate_timeline(
+    pipe: Any,
+    timeline: Any,
+    *,
+    seconds: float | None = None,
+    history: Any = None,
+    seed: int = 0,
+    steps: int = 50,
+    guidance: Any = None,
+    execute_seconds: float | None = None,
+    description: Any = None,
+    **stream_options: Any,
+) -> Any:
+    """``pipe.stream`` over ``timeline`` collected into a :class:`~omg_core.runtime.pipeline.GeneratedMotion`.
+
+    seconds: default the timeline's end; execute_seconds: default a whole plan per replan
+    (one plan per chunk of a condition sequence, as the official offline pipeline does).
+    description: what goes into ``meta["conditions"]`` (default: the timeline's segments).
+    """
+    import time as _time
+
+    from omg_core._version import __version__
+    from omg_core.runtime.pipeline import GeneratedMotion
+
+    fps, horizon = pipe.fps, pipe.horizon
+    plan_seconds = horizon / fps
+    total = seconds if seconds is not None else timeline.end
+    if total is None:
+        raise ConfigError("generate_timeline: the timeline is open-ended; give seconds")
+    begin = _time.perf_counter()
+    chunks = list(
+        pipe.stream(
+            history,
+            timeline,
+            plan_seconds=plan_seconds,
+            execute_seconds=plan_seconds if execute_seconds is None else execute_seconds,
+            seconds=total,
+            seed=seed,
+            steps=steps,
+            guidance=guidance,
+            **stream_options,
+        )
+    )
+    qpos = np.concatenate([chunk.executed_qpos for chunk in chunks], axis=0)
+    raw = np.concatenate([chunk.features[: chunk.num_executed] for chunk in chunks], axis=0)
+    normalized = np.concatenate([chunk.features_normalized[: chunk.num_executed] for chunk in chunks], axis=0)
+    meta = {
+        "generator": "omg_core.runtime.condition_sequence.generate_timeline",
+        "model": pipe.describe(),
+        "conditions": timeline.describe() if description is None else description,
+        "seed": int(seed),
+        "steps": int(steps),
+        "seconds": float(total),
+        "fps": fps,
+        "plans": [
+            {
+                "start_frame": chunk.start_frame,
+                "frames": chunk.num_executed,
+                "conditions": chunk.conditions,
+                "guidance": chunk.stats.get("guidance"),
+                "sampling_ms": chunk.stats.get("sampling_ms"),
+                "nfe": chunk.stats.get("nfe"),
+            }
+            for chunk in chunks
+        ],
+        "wall_seconds": _time.perf_counter() - begin,
+        "omg_version": __version__,
+    }
+    return GeneratedMotion(
+        qpos=qpos.astype(np.float32),
+        features=raw.astype(np.float32),
+        features_normalized=normalized.astype(np.float32),
+        fps=fps,
+        meta=meta,
+        anchors=np.stack([chunk.anchor_qpos for chunk in chunks]).astype(np.float32),
+        plan_starts=[chunk.start_frame for chunk in chunks],
     )

@@ -54,6 +54,7 @@ class LiveTrackerConfig(BaseModel):
     replan_threshold_frames: int = Field(40, ge=0, description="ask for a plan at this many buffered frames")
     request_interval_s: float = Field(0.1, ge=0, description="least time between two requests")
     request_timeout_s: float = Field(30.0, gt=0)
+    error_backoff_s: float = Field(1.0, ge=0, description="wait this long after an error reply")
     root_assist: float | None = Field(None, gt=0, le=1, description="root assist cap (fraction of weight)")
     reset_after_fall_s: float | None = Field(1.0, gt=0, description="put a fallen robot back after this long")
 
@@ -162,6 +163,7 @@ class LiveTracker:
         except PlanServerError as exc:
             self.errors.append(str(exc))
             del self.errors[:-20]
+            self._last_request = time.perf_counter() + self.config.error_backoff_s  # do not hammer the server
             return
         if plan is None:
             return

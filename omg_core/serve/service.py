@@ -387,7 +387,8 @@ class PlanService:
             self.counters["errors"] += 1
             if session.job is job:
                 session.job = None
-            logger.warning("planning failed: %s: %s", type(job.error).__name__, job.error)
+            level = logging.INFO if isinstance(job.error, OMGError) else logging.WARNING
+            logger.log(level, "planning failed: %s: %s", type(job.error).__name__, job.error)
             return [_error(w.envelope, w.request.request_id, job.error) for w in job.waiters]
         if not job.waiters:
             return []  # async: kept in the session until the next request collects it
