@@ -190,7 +190,18 @@ def generate(
             "modality and each modality's default for several.",
         ),
     ] = None,
-    seconds: Annotated[float, typer.Option("--seconds", min=1e-3, help="Duration to generate (s).")] = 2.0,
+    condition_sequence: Annotated[
+        str | None,
+        typer.Option(
+            "--condition-sequence",
+            help="One condition per plan in the official syntax, e.g. 'text[2]: walk forward | text: turn around | "
+            "audio: song.wav' (plans of the model's horizon; --seconds defaults to the sequence's length). "
+            "Not combined with the per-modality options.",
+        ),
+    ] = None,
+    seconds: Annotated[
+        float | None, typer.Option("--seconds", min=1e-3, help="Duration to generate (s; default 2, or the sequence's).")
+    ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the sampling noise.")] = 0,
     steps: Annotated[int, typer.Option("--steps", min=1, max=1000, help="DDIM steps.")] = 50,
     execute_seconds: Annotated[
@@ -285,18 +296,34 @@ def generate(
     history_qpos = None
     if history is not None:
         history_qpos = load_motion(history, fps=pipe.fps).qpos[-pipe.history_len :]
-    motion = pipe.generate(
-        history=history_qpos,
-        seconds=seconds,
-        seed=seed,
-        steps=steps,
-        guidance=guidance,
-        execute_seconds=execute_seconds,
-        seam_blend_frames=seam_blend,
-        ensemble_decay=ensemble_decay,
-        clip_x0=clip_x0,
-        **modality_inputs,
-    )
+    if condition_sequence is not None:
+        motion = _generate_sequence(
+            pipe,
+            condition_sequence,
+            modality_inputs,
+            history=history_qpos,
+            seconds=seconds,
+            seed=seed,
+            steps=steps,
+            guidance=guidance,
+            execute_seconds=execute_seconds,
+            seam_blend_frames=seam_blend,
+            ensemble_decay=ensemble_decay,
+            clip_x0=clip_x0,
+        )
+    else:
+        motion = pipe.generate(
+            history=history_qpos,
+            seconds=2.0 if seconds is None else seconds,
+            seed=seed,
+            steps=steps,
+            guidance=guidance,
+            execute_seconds=execute_seconds,
+            seam_blend_frames=seam_blend,
+            ensemble_decay=ensemble_decay,
+            clip_x0=clip_x0,
+            **modality_inputs,
+        )
     written = None if out is None else motion.save(out, robot=pipe.robot)
     summary: dict[str, Any] = {
         "out": None if written is None else str(written),
@@ -305,10 +332,10 @@ def generate(
         "seconds": motion.duration,
         "model": motion.meta["model"],
         "conditions": motion.meta["conditions"],
-        "guidance": motion.meta["guidance"],
+        "guidance": motion.meta.get("guidance"),
         "seed": seed,
         "steps": steps,
-        "acceleration": motion.meta["acceleration"],
+        "acceleration": motion.meta.get("acceleration"),
         "plans": motion.meta["plans"],
         "wall_seconds": motion.meta["wall_seconds"],
     }
@@ -329,3 +356,26 @@ def generate(
     typer.echo(f"conditions: {conditions}; guidance: {json.dumps(summary['guidance'])}")
     if render is not None:
         typer.echo(f"rendered {summary['render']}")
+
+
+def _generate_sequence(pipe: Any, sequence: str, modality_inputs: dict[str, Any], **options: Any) -> Any:
+    """``omg generate --condition-sequence``: one plan per chunk of the official condition sequence."""
+    from omg_core.errors import ConfigError
+    from omg_core.runtime.condition_sequence import generate_timeline
+    from omg_core.runtime.streaming import Timeline
+
+    if modality_inputs:
+        raise ConfigError(
+            f"--condition-sequence sets every condition; drop the modality options ({', '.join(modality_inputs)})"
+        )
+    timeline = Timeline.from_condition_sequence(
+        sequence, modalities=pipe.modalities, fps=pipe.fps, frames_per_chunk=pipe.horizon
+    )
+    motion = generate_timeline(
+        pipe,
+        timeline,
+        description={"condition_sequence": sequence, "segments": timeline.describe()},
+        **options,
+    )
+    motion.meta["acceleration"] = pipe.sampler().describe()
+    return motion

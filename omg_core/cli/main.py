@@ -35,6 +35,7 @@ COMMAND_MODULES: list[str] = [
     "omg_core.cli.bench",
     "omg_core.cli.export",
     "omg_core.cli.eval",
+    "omg_core.cli.serve",
 ]
 
 
