@@ -1,4 +1,4 @@
-"""``omg export``: deployable artifacts of a checkpoint (``omg export onnx``)."""
+"""``omg export``: deployable artifacts: a checkpoint as ONNX, motion for trackers (HoloMotion clip, qpos CSV)."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ from typing import Annotated
 
 import typer
 
-from omg_core.cli.options import JsonOption
+from omg_core.cli.options import JsonOption, RobotOption
 
 export_app = typer.Typer(
     name="export",
-    help="Export a checkpoint for deployment (ONNX).",
+    help="Export a checkpoint for deployment (ONNX), or motion for trackers (HoloMotion clip, CSV).",
     no_args_is_help=True,
 )
 
@@ -47,3 +47,73 @@ def onnx(
     typer.echo(f"inputs: {', '.join(report.inputs)} -> {', '.join(report.outputs)}")
     if report.max_abs_diff is not None:
         typer.echo(f"ONNX Runtime vs PyTorch: max |Δ| = {report.max_abs_diff:.2e}")
+
+
+ReferenceArgument = Annotated[
+    Path, typer.Argument(help="MOTION.npz, a qpos .npz (qpos_36 / pred_qpos_36 / qpos, fps), .npy, or a g1-moves .csv.")
+]
+ReferenceFpsOption = Annotated[
+    float | None,
+    typer.Option("--reference-fps", min=1e-3, help="Frame rate of the input when it records none (.npy, .csv: 60)."),
+]
+
+
+@export_app.command("holomotion")
+def holomotion(
+    motion: ReferenceArgument,
+    out: Annotated[Path, typer.Option("--out", "-o", help="The HoloMotion deployment clip (.npz) to write.")],
+    fps: Annotated[float, typer.Option("--fps", min=1e-3, help="Clip frame rate (HoloMotion runs at 50 Hz).")] = 50.0,
+    reference_fps: ReferenceFpsOption = None,
+    metadata: Annotated[
+        str | None, typer.Option("--metadata", help="Extra JSON object merged into the clip's metadata.")
+    ] = None,
+    robot: RobotOption = None,
+    json_output: JsonOption = False,
+) -> None:
+    """Write MOTION as the official HoloMotion deployment clip: resampled to --fps (slerp), MuJoCo body poses (xyzw)
+    and velocities, joint / body names and metadata, exactly as the official exporter does."""
+    from omg_core.errors import ConfigError
+    from omg_core.motion.g1 import G1
+    from omg_core.motion.tracker_formats import export_holomotion
+
+    extra = None
+    if metadata is not None:
+        try:
+            extra = json.loads(metadata)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"--metadata is not JSON: {exc}") from None
+        if not isinstance(extra, dict):
+            raise ConfigError("--metadata must be a JSON object")
+    report = export_holomotion(
+        motion, out, target_fps=fps, reference_fps=reference_fps, robot=G1.load(robot), metadata=extra
+    )
+    if json_output:
+        typer.echo(json.dumps(report, indent=2))
+        return
+    typer.echo(f"wrote {report['out']}: {report['frames']} frames at {report['fps']:g} FPS, {report['bodies']} bodies")
+
+
+@export_app.command("csv")
+def csv(
+    motion: ReferenceArgument,
+    out: Annotated[Path, typer.Option("--out", "-o", help="The .csv to write.")],
+    layout: Annotated[
+        str,
+        typer.Option(
+            "--layout",
+            help="g1-moves (60 FPS) or beyondmimic (30 FPS, the LAFAN1 G1 CSVs); both: no header, root xyz, "
+            "root quaternion x y z w, 29 joints (G1 order).",
+        ),
+    ] = "g1-moves",
+    fps: Annotated[float | None, typer.Option("--fps", min=1e-3, help="Frame rate (default: the layout's).")] = None,
+    reference_fps: ReferenceFpsOption = None,
+    json_output: JsonOption = False,
+) -> None:
+    """Write MOTION as a qpos CSV a tracker training pipeline reads (g1-moves / BeyondMimic layout)."""
+    from omg_core.motion.tracker_formats import export_csv
+
+    report = export_csv(motion, out, layout=layout, fps=fps, reference_fps=reference_fps)
+    if json_output:
+        typer.echo(json.dumps(report, indent=2))
+        return
+    typer.echo(f"wrote {report['out']}: {report['frames']} frames at {report['fps']:g} FPS ({report['layout']} layout)")
