@@ -375,7 +375,8 @@ class ConditionChunk:
             out[OFFICIAL_MODALITIES["text"]] = self.text
         if self.audio is not None:
             start = self.audio_start_frame if audio_start_frame is None else audio_start_frame
-            out[OFFICIAL_MODALITIES["audio"]] = (str(self.audio.file), start / self.audio.fps)
+            if start < self.audio.feature_frames():  # past its end the audio is silent: no audio condition
+                out[OFFICIAL_MODALITIES["audio"]] = (str(self.audio.file), start / self.audio.fps)
         if self.human is not None:
             start = self.human_start_frame if human_start_frame is None else human_start_frame
             out[OFFICIAL_MODALITIES["humanref"]] = {

@@ -169,9 +169,14 @@ class PlanClient:
         return plan
 
     def _note(self, plan: MotionPlanChunk) -> None:
+        reported = plan.metadata.get("omg", {}).get("lost_plan_ids") if isinstance(plan.metadata.get("omg"), dict) else None
+        for plan_id in reported or ():
+            if isinstance(plan_id, int) and plan_id not in self.lost_plan_ids and plan_id != plan.plan_id:
+                self.lost_plan_ids.append(plan_id)
         if self.last_plan_id is None or plan.plan_id > self.last_plan_id:
             if self.last_plan_id is not None and plan.plan_id > self.last_plan_id + 1:
-                self.lost_plan_ids.extend(range(self.last_plan_id + 1, plan.plan_id))
+                gap = range(self.last_plan_id + 1, plan.plan_id)
+                self.lost_plan_ids.extend(i for i in gap if i not in self.lost_plan_ids)
             self.last_plan_id = plan.plan_id
             self.plans_received += 1
 

@@ -119,6 +119,7 @@ class Session:
     key: str
     next_plan_id: int = 0
     last_sent_id: int | None = None
+    first_sent_id: int | None = None
     latest: MotionPlanChunk | None = None
     job: Job | None = None
     prompt: str | None = None
@@ -131,6 +132,15 @@ def _error(envelope: list[bytes], request_id: str | None, exc: BaseException) ->
     kind = type(exc).__name__ if isinstance(exc, (OMGError, ValueError, KeyError, OSError)) else "InternalError"
     message = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
     return Outgoing(envelope, encode_error(request_id, kind, str(message)))
+
+
+def _lost(session: Session, request: RobotStateRequest) -> list[int]:
+    """Plan ids sent to ``session`` that ``request`` says it never received."""
+    if session.last_sent_id is None:
+        return []
+    if request.last_plan_id is None:
+        return list(range(session.first_sent_id, session.last_sent_id + 1))
+    return list(range(max(request.last_plan_id + 1, session.first_sent_id), session.last_sent_id + 1))
 
 
 def _index(value: Any, name: str) -> int:
@@ -315,11 +325,7 @@ class PlanService:
         if session.job is not None and request.tracker_frame < session.job.launch_frame:
             session.job = None  # the tracker restarted its clock: that plan is for a past it never had
         session.tracker_frame = request.tracker_frame
-        lost = (
-            request.last_plan_id is not None
-            and session.last_sent_id is not None
-            and request.last_plan_id < session.last_sent_id
-        )
+        lost = bool(_lost(session, request))
         if self.config.mode == "sync":
             return self._launch(session, waiter, wait=True)
         job = session.job
@@ -417,9 +423,7 @@ class PlanService:
             return None
         qpos, features = moved
         plan_id = session.next_plan_id
-        lost = []
-        if request.last_plan_id is not None and session.last_sent_id is not None:
-            lost = list(range(request.last_plan_id + 1, session.last_sent_id + 1))
+        lost = _lost(session, request)
         omg = {
             "session": session.key,
             "mode": self.config.mode,
@@ -437,6 +441,8 @@ class PlanService:
         chunk = self._chunk(job, waiter, qpos, features, plan_id, omg)
         session.next_plan_id = plan_id + 1
         session.last_sent_id = plan_id
+        if session.first_sent_id is None:
+            session.first_sent_id = plan_id
         session.latest = chunk
         session.plans += 1
         self.counters["plans"] += 1
@@ -489,9 +495,7 @@ class PlanService:
         latest = session.latest
         assert latest is not None
         request = waiter.request
-        lost = []
-        if request.last_plan_id is not None and session.last_sent_id is not None:
-            lost = list(range(request.last_plan_id + 1, session.last_sent_id + 1))
+        lost = _lost(session, request)
         metadata = dict(latest.metadata)
         omg = dict(metadata.get("omg", {}))
         omg.update({"new_plan": False, "resent": bool(lost), "lost_plan_ids": lost, "planning": session.job is not None})
