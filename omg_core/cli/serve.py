@@ -154,22 +154,28 @@ def serve(
     from omg_core.serve.planner import PipelinePlanner, ServeConfig
     from omg_core.serve.server import PlanServer
 
-    config = ServeConfig(
-        mode=mode,
-        bind=bind,
-        steps=steps,
-        seed=seed,
-        guidance=guidance,
-        tracker_fps=tracker_fps,
-        replan_threshold_frames=replan_threshold,
-        include_motion_features=include_features,
-        condition_sequence=condition_sequence,
-        text=text,
-        audio_type=audio_type,
-        audio_step_frames=audio_step_frames,
-        media_root=media_root,
-        max_payload_bytes=int(max_payload_mb * (1 << 20)),
-    )
+    from pydantic import ValidationError
+
+    try:
+        config = ServeConfig(
+            mode=mode,
+            bind=bind,
+            steps=steps,
+            seed=seed,
+            guidance=guidance,
+            tracker_fps=tracker_fps,
+            replan_threshold_frames=replan_threshold,
+            include_motion_features=include_features,
+            condition_sequence=condition_sequence,
+            text=text,
+            audio_type=audio_type,
+            audio_step_frames=audio_step_frames,
+            media_root=media_root,
+            max_payload_bytes=int(max_payload_mb * (1 << 20)),
+        )
+    except ValidationError as exc:
+        details = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(f"omg serve: {details}") from None
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     server = PlanServer(PipelinePlanner(pipe, steps=steps, guidance=guidance), config, on_plan=_echo_plan if verbose else None)
     server.start()
