@@ -18,7 +18,7 @@ import pytest
 from omg_core.cli import reference
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-PAGES = ["user-guide.md", "index.md", "benchmarks.md", "formats.md"]
+PAGES = ["user-guide.md", "index.md", "benchmarks.md", "formats.md", "serve.md"]
 
 
 def bash_commands(markdown: str) -> list[str]:

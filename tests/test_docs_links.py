@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-PAGES = ["index.md", "user-guide.md", "formats.md", "benchmarks.md", "cli.md"]
+PAGES = ["index.md", "user-guide.md", "formats.md", "benchmarks.md", "cli.md", "serve.md"]
 
 
 def anchors(markdown: str) -> set[str]:

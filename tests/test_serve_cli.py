@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 from serve_fixtures import STEPS, monkeypatch_module, serve_pipe, stand_history  # noqa: F401 (fixtures)
 
 from omg_core.cli.main import main

@@ -146,6 +146,7 @@ class SlowPlanner:
         self.fps = planner.fps
         self.history_len = planner.history_len
         self.modalities = planner.modalities
+        self.horizon = getattr(planner, "horizon", 60)
 
     def plan(self, history_qpos: np.ndarray, inputs: dict[str, Any], *, seed: int) -> PlanOutput:
         begin = time.perf_counter()

@@ -15,13 +15,12 @@ from __future__ import annotations
 import itertools
 import logging
 import threading
-import time
 from collections.abc import Callable
 from typing import Any
 
 from omg_core.errors import ConfigError
 from omg_core.serve.planner import Planner, ServeConfig
-from omg_core.serve.protocol import ProtocolError, RobotStateRequest, decode_message, encode_error
+from omg_core.serve.protocol import ProtocolError, RobotStateRequest, decode_message
 from omg_core.serve.service import Job, Outgoing, PlanService
 
 __all__ = ["PlanServer", "zmq"]
@@ -238,7 +237,3 @@ class PlanServer:
     @property
     def counters(self) -> dict[str, int]:
         return dict(self.service.counters)
-
-
-def error_frames(request_id: str | None, message: str) -> tuple[bytes, bytes]:
-    return encode_error(request_id, "ProtocolError", message)
