@@ -265,3 +265,27 @@ def test_condition_sequence_metadata_and_server_default(planner, serve_pipe, tmp
         with PlanClient(server.endpoint, timeout_s=20) as other:  # a new session walks the server's default
             prompts = [other.request(history, history_fps=30.0, tracker_frame=i).prompt for i in range(3)]
         assert prompts == ["wave", "bow", "bow"]
+
+
+def test_sync_drops_requests_their_session_has_superseded(planner, serve_pipe):
+    slow = SlowPlanner(planner, 0.5)
+    history = stand_history(serve_pipe)
+    meta = {"condition_session_id": "retrying"}
+    with running_server(slow) as server:
+        sockets = [_raw_socket(server.endpoint) for _ in range(3)]
+        try:
+            for index, socket in enumerate(sockets):  # a client that retried twice (new connection each time)
+                request = RobotStateRequest(history, history_fps=30, tracker_frame=index, metadata=meta,
+                                            request_id=f"try-{index}")
+                socket.send_multipart(list(request.to_message()))
+                time.sleep(0.05)
+            replies = [decode_message(*socket.recv_multipart()) for socket in sockets]
+        finally:
+            for socket in sockets:
+                socket.close()
+        kinds = [header["kind"] for header, _ in replies]
+        # the first was being planned; the second waited and was superseded by the third: never planned
+        assert kinds == ["motion_plan_chunk", "error", "motion_plan_chunk"]
+        assert replies[1][0]["error"]["type"] == "Superseded"
+        assert [replies[0][0]["plan_id"], replies[2][0]["plan_id"]] == [0, 1]
+        assert server.counters["superseded"] == 1 and server.counters["plans"] == 2

@@ -96,6 +96,7 @@ class Job:
     ended_perf: float = 0.0
     result: PlanOutput | None = None
     error: BaseException | None = None
+    superseded: bool = False  # a newer request of the session came first: not planned
 
     @property
     def done(self) -> bool:
@@ -103,6 +104,10 @@ class Job:
 
     def run(self, planner: Planner) -> None:
         self.started_wall, self.started_perf = time.time(), time.perf_counter()
+        if self.superseded:
+            self.error = Superseded("a newer request of this session arrived before this one was planned")
+            self.ended_wall, self.ended_perf = self.started_wall, self.started_perf
+            return
         try:
             self.result = planner.plan(self.history, self.inputs, seed=self.seed)
         except Exception as exc:  # reported to the waiting clients as an error reply
@@ -126,6 +131,11 @@ class Session:
     plans: int = 0
     timeline_starts: dict[str, int] = field(default_factory=dict)
     tracker_frame: int = 0
+    queued: Job | None = None  # sync: the session's request waiting for the planner
+
+
+class Superseded(OMGError):
+    """A request was dropped unplanned: the same session sent a newer one (a REQ client retried)."""
 
 
 def _error(envelope: list[bytes], request_id: str | None, exc: BaseException) -> Outgoing:
@@ -381,6 +391,10 @@ class PlanService:
         )
         if self.config.mode == "async":
             session.job = job
+        else:
+            if session.queued is not None and not session.queued.done:
+                session.queued.superseded = True  # its client has given up on it (one request at a time)
+            session.queued = job
         self.pending += 1
         self.jobs.put(job)
         return []
@@ -389,6 +403,11 @@ class PlanService:
         """Replies once the planner thread has finished ``job``."""
         self.pending -= 1
         session = job.session
+        if session.queued is job:
+            session.queued = None
+        if isinstance(job.error, Superseded):
+            self.counters["superseded"] += 1
+            return [_error(w.envelope, w.request.request_id, job.error) for w in job.waiters]
         if job.error is not None:
             self.counters["errors"] += 1
             if session.job is job:
