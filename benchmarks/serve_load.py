@@ -232,7 +232,11 @@ def run_mode(planner: Any, mode: str, args: argparse.Namespace, history: np.ndar
     duplicated = sum(len(ids) - len(set(ids)) for ids in received.values())
     lost = [(session, pid) for session, pid in sent if session in received and pid not in received[session]]
     reported = {c.session: set(c.reported_lost) for c in clients}
-    silent = [(session, pid) for session, pid in lost if pid not in reported[session]]
+    newest = {session: max(ids, default=-1) for session, ids in received.items()}
+    # a loss counts once the client got a later plan (its reply then reports the loss); one at the very
+    # end of a bounded run has no later reply to report it
+    silent = [(s, pid) for s, pid in lost if pid not in reported[s] and pid < newest[s]]
+    unconfirmed = [(s, pid) for s, pid in lost if pid > newest[s]]
     requests = sum(c.done for c in clients)
     return {
         "mode": mode,
@@ -247,6 +251,7 @@ def run_mode(planner: Any, mode: str, args: argparse.Namespace, history: np.ndar
         "duplicated_plan_ids": duplicated,
         "lost_plan_ids": lost,  # replies to requests their client had abandoned (timed out)
         "lost_and_not_reported": silent,  # lost without the server telling the client: must be empty
+        "lost_at_the_end": unconfirmed,
         "id_problems": problems[:10],
         "faults": faults,
         "restart": restarted,

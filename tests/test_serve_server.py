@@ -289,3 +289,24 @@ def test_sync_drops_requests_their_session_has_superseded(planner, serve_pipe):
         assert replies[1][0]["error"]["type"] == "Superseded"
         assert [replies[0][0]["plan_id"], replies[2][0]["plan_id"]] == [0, 1]
         assert server.counters["superseded"] == 1 and server.counters["plans"] == 2
+
+
+def test_async_new_prompt_takes_effect_at_the_next_plan(planner, serve_pipe):
+    history = stand_history(serve_pipe)
+    with running_server(SlowPlanner(planner, 0.3), mode="async") as server:
+        with PlanClient(server.endpoint, timeout_s=20) as client:
+            first = client.request(history, history_fps=30.0, tracker_frame=0, prompt="walk forward")
+            # plenty buffered, but a new prompt: a plan is launched at once, the current one comes back
+            now = client.request(history, history_fps=30.0, tracker_frame=10, buffer_remaining_frames=89,
+                                 prompt="turn around")
+            assert now.plan_id == first.plan_id == 0 and now.metadata["omg"]["planning"]
+            # a second change while that plan is computed: it is dropped and planned again
+            client.request(history, history_fps=30.0, tracker_frame=12, buffer_remaining_frames=87, prompt="bow")
+            deadline = time.monotonic() + 20
+            plan = now
+            while plan.plan_id == 0 and time.monotonic() < deadline:
+                time.sleep(0.1)
+                plan = client.request(history, history_fps=30.0, tracker_frame=20, buffer_remaining_frames=79)
+        assert plan.plan_id == 1 and plan.prompt == "bow"  # the first relaunch ("turn around") was discarded
+        assert plan.metadata["omg"]["skipped_tracker_frames"] == 8
+        assert server.counters["discarded"] == 1

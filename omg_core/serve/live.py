@@ -78,7 +78,8 @@ class LiveTracker:
         self._lock = threading.Lock()
         self.prompt: str | None = None
         self.metadata: dict[str, Any] = {}
-        self.frame = 0  # tracker frames executed
+        self.frame = 0  # tracker frames executed from the buffer (the protocol's tracker_frame)
+        self.steps = 0  # control steps simulated (the frame counter plus the steps spent holding)
         self._buffer = np.zeros((0, 36))  # reference at control_hz; row i is tracker frame _offset + i
         self._offset = 0
         self._reference: Reference | None = None
@@ -103,6 +104,7 @@ class LiveTracker:
         self.scene.write_state(self.data, np.asarray(qpos, dtype=np.float64))
         mujoco.mj_forward(self.model, self.data)
         state = self.scene.read_qpos(self.data).copy()
+        self._hold = state
         self._history = [state] * max(2, math.ceil(self.config.history_frames * self.config.control_hz / self.config.history_fps) + 2)
         self._fallen_steps = 0
 
@@ -146,7 +148,7 @@ class LiveTracker:
             self.history(),
             history_fps=self.config.history_fps,
             tracker_frame=self.frame,
-            buffer_remaining_frames=0 if prompt_changed else self.buffer_remaining,
+            buffer_remaining_frames=self.buffer_remaining,
             prompt=prompt if prompt is not None else None,
             metadata=metadata,
         )
@@ -208,11 +210,13 @@ class LiveTracker:
         self._maybe_request(now)
         cfg = self.config
         with self._lock:
-            if self._reference is None or self.buffer_remaining == 0:
-                hold = self.scene.read_qpos(self.data)  # nothing to track: hold still
+            executing = self._reference is not None and self.buffer_remaining > 0
+            if not executing:
+                # Nothing to track: hold the last reference pose. The tracker frame does not advance
+                # (it counts executed buffer frames, as the official bridge's cursor does).
                 self.scene.set_actuator_mode("targets")
-                self.data.ctrl[:] = np.clip(hold[7:], self.lower, self.upper)
-                reference_qpos = reference_qvel = None
+                self.data.ctrl[:] = np.clip(self._hold[7:], self.lower, self.upper)
+                reference_qpos, reference_qvel = self._hold, np.zeros(35)
             else:
                 time_s = (self.frame - self._reference_start) / cfg.control_hz
                 action = self.tracker.act(self.model, self.data, self._reference, time_s)
@@ -223,7 +227,8 @@ class LiveTracker:
                     self.data.ctrl[:] = np.clip(action.values, -self.scene.effort_limits, self.scene.effort_limits)
                 reference_qpos = self._reference.qpos_at(time_s)
                 reference_qvel = self._reference.qvel_at(time_s)
-            if self.assist is not None and reference_qpos is not None:
+                self._hold = reference_qpos
+            if self.assist is not None:
                 self.data.xfrc_applied[self.scene.root_body_id] = self.assist.wrench(self.data, reference_qpos, reference_qvel)
             mujoco.mj_step(self.model, self.data, nstep=cfg.control_substeps)
             state = self.scene.read_qpos(self.data).copy()
@@ -231,17 +236,19 @@ class LiveTracker:
             raise OMGError("the simulation diverged")
         self._history.append(state)
         del self._history[: -int(4 * cfg.control_hz)]
-        self.frame += 1
+        self.steps += 1
+        if executing:
+            self.frame += 1
         self._watch_fall(state, reference_qpos)
 
-    def _watch_fall(self, state: np.ndarray, reference_qpos: np.ndarray | None) -> None:
+    def _watch_fall(self, state: np.ndarray, reference_qpos: np.ndarray) -> None:
         if self.config.reset_after_fall_s is None:
             return
         up_z = float(self.data.xmat[self.scene.root_body_id, 8])
         fallen = state[2] < 0.35 or up_z < 0.5
         self._fallen_steps = self._fallen_steps + 1 if fallen else 0
         if self._fallen_steps >= self.config.reset_after_fall_s * self.config.control_hz:
-            target = reference_qpos if reference_qpos is not None else np.asarray(self.robot.stand_qpos)
+            target = reference_qpos
             with self._lock:
                 self.reset(target)
             self.resets += 1
@@ -264,7 +271,7 @@ class LiveTracker:
         plan = self.latest_plan
         return {
             "tracker_frame": self.frame,
-            "time_s": self.frame / self.config.control_hz,
+            "time_s": self.steps / self.config.control_hz,
             "buffer_remaining_frames": self.buffer_remaining,
             "plan_id": None if plan is None else plan.plan_id,
             "plans": self.plans,

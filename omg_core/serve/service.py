@@ -97,6 +97,7 @@ class Job:
     result: PlanOutput | None = None
     error: BaseException | None = None
     superseded: bool = False  # a newer request of the session came first: not planned
+    discarded: bool = False  # async: the session's prompt changed while this was planned
 
     @property
     def done(self) -> bool:
@@ -327,8 +328,11 @@ class PlanService:
         self.counters["requests"] += 1
         session_id = request.metadata.get("condition_session_id")
         session = self._session(str(session_id) if session_id is not None else key)
+        prompt_changed = False
         if request.prompt is not None:
-            session.prompt = request.prompt.strip() or None
+            prompt = request.prompt.strip() or None
+            prompt_changed = prompt != session.prompt
+            session.prompt = prompt
         if request.last_plan_id is not None and session.last_sent_id is None:
             session.next_plan_id = max(session.next_plan_id, request.last_plan_id + 1)
         waiter = Waiter(envelope, request, received_wall, received_perf)
@@ -339,6 +343,18 @@ class PlanService:
         if self.config.mode == "sync":
             return self._launch(session, waiter, wait=True)
         job = session.job
+        if job is not None and prompt_changed:
+            # planned for the old prompt: the new prompt takes effect at the next plan, so plan again now
+            # (waiters move to the new plan; the old result is dropped when it arrives)
+            session.job = None
+            job.discarded = True
+            waiters, job.waiters = job.waiters, []
+            replies = self._launch(session, waiter, wait=session.latest is None or request.buffer_remaining_frames == 0)
+            if session.job is not None:
+                session.job.waiters.extend(waiters)
+            if replies or session.job is None or any(w is waiter for w in session.job.waiters):
+                return replies
+            return [self._resend(session, waiter)]
         if job is not None and job.done:
             session.job = None
             reply = self._deliver(job, waiter)
@@ -355,7 +371,7 @@ class PlanService:
             return [self._resend(session, waiter)]
         if nothing_to_run:
             return self._launch(session, waiter, wait=True)
-        if request.buffer_remaining_frames <= self.config.replan_threshold_frames:
+        if prompt_changed or request.buffer_remaining_frames <= self.config.replan_threshold_frames:
             replies = self._launch(session, waiter, wait=False)
             return replies or [self._resend(session, waiter)]
         return [self._resend(session, waiter)]
@@ -415,6 +431,9 @@ class PlanService:
             level = logging.INFO if isinstance(job.error, OMGError) else logging.WARNING
             logger.log(level, "planning failed: %s: %s", type(job.error).__name__, job.error)
             return [_error(w.envelope, w.request.request_id, job.error) for w in job.waiters]
+        if job.discarded and not job.waiters:
+            self.counters["discarded"] += 1
+            return []
         if not job.waiters:
             return []  # async: kept in the session until the next request collects it
         if session.job is job:
