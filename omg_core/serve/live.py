@@ -137,7 +137,11 @@ class LiveTracker:
         if self.client.pending is not None:
             return
         prompt_changed = self.prompt != self._prompt_sent
-        if self.buffer_remaining > self.config.replan_threshold_frames and not prompt_changed:
+        # ask early enough for the plan to arrive before the buffer runs out (sync: the round trip is the
+        # planning; async: the server plans after this request arrives)
+        expected = max(self.round_trip_s or 0.0, self.latency_s or 0.0)
+        lead = math.ceil(1.5 * expected * self.config.control_hz)
+        if self.buffer_remaining > max(self.config.replan_threshold_frames, lead) and not prompt_changed:
             return
         if now - self._last_request < self.config.request_interval_s:
             return
@@ -169,9 +173,9 @@ class LiveTracker:
             return
         if plan is None:
             return
-        self.round_trip_s = plan.metadata.get("realtime_transport", {}).get("client_request_total_ms", 0.0) / 1000.0
         if not self.client.is_new(plan, previous):
             return
+        self.round_trip_s = plan.metadata.get("realtime_transport", {}).get("client_request_total_ms", 0.0) / 1000.0
         self.splice(plan)
 
     def splice(self, plan: MotionPlanChunk) -> None:

@@ -16,7 +16,7 @@ the request's ``tracker_frame`` (the client bridges the frames it executes
 while waiting, as the official bridge does).
 
 **async**: a request reporting ``buffer_remaining_frames <= replan_threshold_frames``
-launches a plan from its history on the planner thread and is answered at
+(or, when planning is slower than that, 1.5 x the recent planning latency in frames) launches a plan from its history on the planner thread and is answered at
 once with the session's current plan (same ``plan_id``: nothing new). The
 first request after the plan is ready receives it with the tracker frames
 executed since the launch skipped (the plan is resampled to start at that
@@ -195,6 +195,7 @@ class PlanService:
         self.sessions: collections.OrderedDict[str, Session] = collections.OrderedDict()
         self._sequences: collections.OrderedDict[tuple, ConditionSequence] = collections.OrderedDict()
         self.pending = 0
+        self.latency_s = 0.0
         self.counters = collections.Counter()
         if self.config.prompt_modality not in planner.modalities and self.config.text:
             raise ConfigError(
@@ -371,10 +372,16 @@ class PlanService:
             return [self._resend(session, waiter)]
         if nothing_to_run:
             return self._launch(session, waiter, wait=True)
-        if prompt_changed or request.buffer_remaining_frames <= self.config.replan_threshold_frames:
+        if prompt_changed or request.buffer_remaining_frames <= self._threshold(request):
             replies = self._launch(session, waiter, wait=False)
             return replies or [self._resend(session, waiter)]
         return [self._resend(session, waiter)]
+
+    def _threshold(self, request: RobotStateRequest) -> int:
+        """Buffered tracker frames at which async replans: the configured threshold, or more when planning
+        takes longer than that many frames (1.5 x the recent planning latency), so the plan is ready in time."""
+        tracker_fps = _fps(request.metadata.get("tracker_fps", self.config.tracker_fps), "tracker_fps")
+        return max(self.config.replan_threshold_frames, math.ceil(1.5 * self.latency_s * tracker_fps))
 
     def _launch(self, session: Session, waiter: Waiter, *, wait: bool) -> list[Outgoing]:
         request = waiter.request
@@ -419,6 +426,8 @@ class PlanService:
         """Replies once the planner thread has finished ``job``."""
         self.pending -= 1
         session = job.session
+        if job.result is not None:  # recent planning latency (exponential average) for the async threshold
+            self.latency_s = job.latency if self.latency_s == 0.0 else 0.7 * self.latency_s + 0.3 * job.latency
         if session.queued is job:
             session.queued = None
         if isinstance(job.error, Superseded):
@@ -443,6 +452,8 @@ class PlanService:
         first = self._deliver(job, newest)
         if first is not None:
             replies.append(first)
+        else:  # planned too slowly: the tracker has executed past the plan's end; plan from where it is now
+            replies.extend(self._launch(session, newest, wait=True))
         for waiter in job.waiters:
             if waiter is not newest and session.latest is not None:
                 replies.append(self._resend(session, waiter))
