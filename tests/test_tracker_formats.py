@@ -55,6 +55,24 @@ def test_holomotion_export_equals_the_official_exporter(case, tmp_path):
     np.testing.assert_allclose(np.linalg.norm(got["ref_global_rotation_quat"], axis=-1), 1.0, atol=1e-5)
 
 
+def test_holomotion_clip_reads_back_as_qpos(tmp_path):
+    if not _cases():
+        pytest.skip("no fixture")
+    case = _cases()[0]
+    source = HOLOMOTION / case["reference_file"]
+    qpos = np.load(source)["qpos_36"]
+    clip = load_reference(HOLOMOTION / case["output_file"])  # the official exporter's file
+    assert clip.fps == case["target_fps"] and clip.qpos.shape == (case["frames"], 36)
+    # 30 and 50 FPS meet every 0.1 s: source frames 0, 3, 6, ... are clip frames 0, 5, 10, ...
+    count = min(qpos[::3].shape[0], clip.qpos[::5].shape[0])
+    np.testing.assert_allclose(clip.qpos[::5][:count], qpos[::3][:count], atol=1e-5)
+    out = tmp_path / "back.csv"
+    assert main(["export", "csv", str(HOLOMOTION / case["output_file"]), "--out", str(out), "--layout", "beyondmimic"]) == 0
+    back = load_motion(out, source_fps=30.0, fps=30.0).qpos  # 299 frames at 50 Hz end 1/150 s before 180 at 30
+    assert back.shape[0] == qpos.shape[0] - 1
+    np.testing.assert_allclose(back[::3], qpos[: back.shape[0]][::3], atol=2e-5)  # exact where 30 and 50 FPS meet
+
+
 def test_holomotion_of_an_omg_motion_file(tmp_path):
     reference = np.load(HOLOMOTION / _cases()[0]["reference_file"]) if _cases() else pytest.skip("no fixture")
     motion = Motion(qpos=reference["qpos_36"][:61], fps=30.0, meta={"model": "x"})

@@ -73,7 +73,8 @@ def _check_fps(value: Any, where: str) -> float:
 
 
 def load_reference(path: str | os.PathLike[str], fps: float | None = None) -> ReferenceClip:
-    """Read ``MOTION.npz`` / qpos ``.npz`` (keys ``qpos_36``, ``pred_qpos_36`` or ``qpos``) / ``.npy`` / g1 ``.csv``.
+    """Read ``MOTION.npz`` / qpos ``.npz`` (keys ``qpos_36``, ``pred_qpos_36`` or ``qpos``) / a HoloMotion clip /
+    ``.npy`` / g1 ``.csv``.
 
     fps overrides the file's rate (needed for ``.npy``; a CSV defaults to 60, the g1-moves rate).
     Metadata = the file's scalar entries (strings, numbers) other than qpos and fps.
@@ -98,6 +99,8 @@ def load_reference(path: str | os.PathLike[str], fps: float | None = None) -> Re
             raise MotionFormatError(f"{source}: not a readable .npz ({exc})") from None
         with archive:
             key = next((key for key in _QPOS_KEYS if key in archive.files), None)
+            if key is None and {"ref_dof_pos", "ref_global_translation", "ref_global_rotation_quat"} <= set(archive.files):
+                return _holomotion_reference(source, archive, fps)
             if key is None:
                 raise MotionFormatError(f"{source}: no qpos_36, pred_qpos_36 or qpos array (has {archive.files})")
             qpos = np.asarray(archive[key])
@@ -130,6 +133,24 @@ def load_reference(path: str | os.PathLike[str], fps: float | None = None) -> Re
     if rate is None:
         raise MotionFormatError(f"{source}: the file records no frame rate; pass --fps")
     return ReferenceClip(source, qpos, rate, metadata)
+
+
+def _holomotion_reference(source: Path, archive: Any, fps: float | None) -> ReferenceClip:
+    """A HoloMotion clip read back as qpos: the root body's translation and orientation, the joints."""
+    dof = np.asarray(archive["ref_dof_pos"], dtype=np.float32)
+    translation = np.asarray(archive["ref_global_translation"], dtype=np.float32)
+    rotation = np.asarray(archive["ref_global_rotation_quat"], dtype=np.float32)
+    frames = dof.shape[0]
+    if dof.shape != (frames, 29) or translation.shape[:1] != (frames,) or rotation.shape[:1] != (frames,):
+        raise MotionFormatError(f"{source}: HoloMotion arrays disagree: {dof.shape}, {translation.shape}, {rotation.shape}")
+    names = [str(name) for name in archive["body_names"]] if "body_names" in archive.files else []
+    root = names.index("pelvis") if "pelvis" in names else 0
+    qpos = np.concatenate([translation[:, root], rotation[:, root][:, [3, 0, 1, 2]], dof], axis=1)  # xyzw -> wxyz
+    rate = fps if fps is not None else (_check_fps(archive["fps"], str(source)) if "fps" in archive.files else None)
+    if rate is None:
+        raise MotionFormatError(f"{source}: the file records no frame rate; pass --fps")
+    meta = {"format": "holomotion_deployment_npz"}
+    return ReferenceClip(source, qpos.astype(np.float32), float(rate), meta)
 
 
 def _standardize(quat: np.ndarray) -> np.ndarray:
