@@ -310,3 +310,31 @@ def test_async_new_prompt_takes_effect_at_the_next_plan(planner, serve_pipe):
         assert plan.plan_id == 1 and plan.prompt == "bow"  # the first relaunch ("turn around") was discarded
         assert plan.metadata["omg"]["skipped_tracker_frames"] == 8
         assert server.counters["discarded"] == 1
+
+
+def test_a_stale_reply_never_blocks_poll(planner, serve_pipe):
+    import threading
+
+    history = stand_history(serve_pipe)
+    with running_server(SlowPlanner(planner, 0.6)) as server, PlanClient(server.endpoint, timeout_s=0.1) as client:
+        with pytest.raises(PlanTimeout):
+            client.request(history, history_fps=30.0, tracker_frame=0)  # its reply comes ~0.5 s later
+        client.begin(client.build(history, history_fps=30.0, tracker_frame=1))
+        results: list = []
+
+        def poll_until_plan() -> None:
+            deadline = time.monotonic() + 15
+            while time.monotonic() < deadline:
+                began = time.monotonic()
+                plan = client.poll(timeout_s=0.05)  # the stale reply shows up as readable here
+                results.append(time.monotonic() - began)
+                if plan is not None:
+                    results.append(plan)
+                    return
+
+        thread = threading.Thread(target=poll_until_plan, daemon=True)
+        thread.start()
+        thread.join(20)
+        assert not thread.is_alive(), "poll blocked on a stale reply"
+        assert isinstance(results[-1], MotionPlanChunk) and results[-1].request_tracker_frame == 1
+        assert max(t for t in results[:-1]) < 1.0

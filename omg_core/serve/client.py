@@ -156,9 +156,20 @@ class PlanClient:
         if self._pending is None:
             raise ProtocolError("PlanClient.poll: no request is pending")
         request, sent = self._pending
-        if not self._socket.poll(int(max(0.0, timeout_s) * 1000), self._zmq.POLLIN):
-            return None
-        frames = self._socket.recv_multipart()
+        deadline = time.perf_counter() + max(0.0, timeout_s)
+        while True:
+            remaining_ms = int(max(0.0, deadline - time.perf_counter()) * 1000)
+            if not self._socket.poll(remaining_ms, self._zmq.POLLIN):
+                return None
+            try:
+                # Never a blocking recv: a correlating REQ socket drops a stale reply inside recv, after
+                # poll has reported it, and a blocking recv would then wait for ever.
+                frames = self._socket.recv_multipart(self._zmq.NOBLOCK)
+            except self._zmq.Again:
+                if time.perf_counter() >= deadline:
+                    return None
+                continue
+            break
         self._pending = None
         plan = decode_reply(frames, self.limits)  # raises PlanServerError for an error reply
         if plan.request_id != request.request_id:
