@@ -21,6 +21,26 @@ DOCS = Path(__file__).resolve().parents[1] / "docs"
 PAGES = ["user-guide.md", "index.md", "benchmarks.md", "formats.md", "serve.md"]
 
 
+def _split_outside_quotes(line: str) -> list[str]:
+    """``line`` split at ``&&``, ``;``, ``|`` and ``||`` that are not inside quotes (a quoted ``|`` is an argument)."""
+    parts, current, quote, index = [], [], None, 0
+    while index < len(line):
+        char = line[index]
+        if quote is not None:
+            quote = None if char == quote else quote
+        elif char in "'\"":
+            quote = char
+        elif line.startswith("&&", index) or line.startswith("||", index) or char in ";|":
+            parts.append("".join(current).strip())
+            current = []
+            index += 2 if line.startswith(("&&", "||"), index) else 1
+            continue
+        current.append(char)
+        index += 1
+    parts.append("".join(current).strip())
+    return [part for part in parts if part]
+
+
 def bash_commands(markdown: str) -> list[str]:
     """The `omg ...` commands of a page's ```bash blocks."""
     commands = []
@@ -30,7 +50,7 @@ def bash_commands(markdown: str) -> list[str]:
             line = line.split(" #", 1)[0].strip()
             if not line or line.startswith("#"):
                 continue
-            for part in re.split(r"\s*(?:&&|;|\|\|?)\s*", line):
+            for part in _split_outside_quotes(line):
                 part = re.sub(r"^(?:[A-Z_][A-Z0-9_]*=\S*\s+)+", "", part)  # leading VAR=value assignments
                 if part.startswith("omg ") or part == "omg":
                     commands.append(part)

@@ -105,7 +105,7 @@ class Job:
 
     def run(self, planner: Planner) -> None:
         self.started_wall, self.started_perf = time.time(), time.perf_counter()
-        if self.superseded:
+        if self.superseded or (self.discarded and not self.waiters):
             self.error = Superseded("a newer request of this session arrived before this one was planned")
             self.ended_wall, self.ended_perf = self.started_wall, self.started_perf
             return
@@ -430,6 +430,9 @@ class PlanService:
             self.latency_s = job.latency if self.latency_s == 0.0 else 0.7 * self.latency_s + 0.3 * job.latency
         if session.queued is job:
             session.queued = None
+        if job.discarded and not job.waiters:
+            self.counters["discarded"] += 1
+            return []
         if isinstance(job.error, Superseded):
             self.counters["superseded"] += 1
             return [_error(w.envelope, w.request.request_id, job.error) for w in job.waiters]
@@ -440,9 +443,6 @@ class PlanService:
             level = logging.INFO if isinstance(job.error, OMGError) else logging.WARNING
             logger.log(level, "planning failed: %s: %s", type(job.error).__name__, job.error)
             return [_error(w.envelope, w.request.request_id, job.error) for w in job.waiters]
-        if job.discarded and not job.waiters:
-            self.counters["discarded"] += 1
-            return []
         if not job.waiters:
             return []  # async: kept in the session until the next request collects it
         if session.job is job:

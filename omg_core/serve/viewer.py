@@ -183,9 +183,10 @@ class Viewer:
                 if self.tracker.plans != previous and self._condition is not None:
                     self._condition_plans += 1
                     self._apply_condition()
-            except Exception as exc:  # keep serving the page; show what happened
+            except Exception as exc:  # keep serving the page; show what happened, start the robot again
                 logger.exception("live tracker step failed")
                 self.tracker.errors.append(f"{type(exc).__name__}: {exc}")
+                self.tracker.reset(np.asarray(self.tracker.robot.stand_qpos, dtype=np.float64))
                 time.sleep(0.5)
             next_tick += period
             delay = next_tick - time.perf_counter()
