@@ -60,6 +60,7 @@ COMMAND_MODULES: list[str] = [
     "omg_core.cli.export",
     "omg_core.cli.official",
     "omg_core.cli.eval",
+    "omg_core.cli.serve",
 ]
 
 
