@@ -11,6 +11,7 @@ world-frame qpos, and the history of the second chunk. Once through our sampler 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +25,11 @@ from omg_core.motion import features
 from omg_core.official import import_official
 from omg_core.runtime import OMG
 from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler
-from conftest import OFFICIAL_DIR
 from official_fixtures import load_table, text_condition, use_table
 
 TOL = 1e-4
+# ../shared/official (or $OMG_SHARED/official): the scenarios are parametrized from the files found there.
+OFFICIAL_DIR = Path(os.environ.get("OMG_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "official"
 SCENARIOS = sorted(path.stem.removeprefix("sampling_") for path in (OFFICIAL_DIR / "sampling").glob("sampling_*.json"))
 
 

@@ -179,8 +179,8 @@ def _check_rows(store: DatasetStore, shard: np.ndarray, index: int, rows: np.nda
     """Every row index (B, W) must lie inside the shard: never read (or clip to) rows that are not there."""
     if rows.size and (int(rows.max()) >= shard.shape[0] or int(rows.min()) < 0):
         raise DatasetError(
-            f"{store.root}: a window reads rows {int(rows.min())}..{int(rows.max())} of {kind} shard {index}, "
-            f"which has {shard.shape[0]} rows (damaged dataset: run `omg data verify`)"
+            f"{store.root}: a window reads rows {int(rows.min())}..{int(rows.max())} of {kind} shard {index}, which has "
+            f"{shard.shape[0]} rows (rows must be >= 0 and < {shard.shape[0]}; damaged dataset: run `omg data verify`)"
         )
 
 

@@ -304,7 +304,8 @@ class _MotionSample(BaseModel):
     model_config = ConfigDict(extra="allow", strict=True)
 
     clip: str = Field(min_length=1)
-    start: int = Field(ge=0)
+    # the window's first history frame before clamping: negative for windows at a clip's start (history = frame 0)
+    start: int = Field(ge=-10_000)
     file: str = Field(min_length=1)
 
 
