@@ -47,6 +47,7 @@ __all__ = [
     "QPOS_DIM",
     "SHIPPED_MJCF",
     "FootSole",
+    "foot_soles",
     "RobotModelError",
 ]
 
@@ -166,6 +167,23 @@ def _sidecar() -> Mapping[str, Any]:
     return data
 
 
+@functools.lru_cache(maxsize=1)
+def foot_soles() -> tuple[FootSole, FootSole]:
+    """The (left, right) sole rectangles of the G1 description (the same for every G1 MJCF: link frames)."""
+    sidecar = _sidecar()
+    feet = []
+    for side in ("left", "right"):
+        spec = sidecar["feet"][side]
+        cx, cy, cz = spec["sole_center"]
+        hx, hy = spec["sole_half_extent"]
+        corners = np.array(
+            [[cx + hx, cy + hy, cz], [cx + hx, cy - hy, cz], [cx - hx, cy - hy, cz], [cx - hx, cy + hy, cz]]
+        )
+        body_index = BODY_NAMES.index(spec["body"])
+        feet.append(FootSole(side, spec["body"], body_index, _readonly(corners), _readonly([cx, cy, cz])))
+    return feet[0], feet[1]
+
+
 def _resolve_path(path: str | os.PathLike[str] | None) -> tuple[Path, str]:
     if path is not None:
         return Path(path).expanduser(), "argument"
@@ -235,17 +253,7 @@ class G1:
         self.kp = _readonly(gains[0])
         self.kd = _readonly(gains[1])
 
-        feet = []
-        for side in ("left", "right"):
-            spec = sidecar["feet"][side]
-            cx, cy, cz = spec["sole_center"]
-            hx, hy = spec["sole_half_extent"]
-            corners = np.array(
-                [[cx + hx, cy + hy, cz], [cx + hx, cy - hy, cz], [cx - hx, cy - hy, cz], [cx - hx, cy + hy, cz]]
-            )
-            body_index = BODY_NAMES.index(spec["body"])
-            feet.append(FootSole(side, spec["body"], body_index, _readonly(corners), _readonly([cx, cy, cz])))
-        self.feet: tuple[FootSole, FootSole] = (feet[0], feet[1])
+        self.feet: tuple[FootSole, FootSole] = foot_soles()
         sources["feet"] = f"{_SIDECAR.name}: feet"
         self.stand_qpos = _readonly(sidecar["stand_qpos"])
         sources["stand_qpos"] = f"{_SIDECAR.name}: stand_qpos"

@@ -373,16 +373,20 @@ class Executor:
             action = tracker_impl.act(model, data, reference, now)
             if not isinstance(action, Action):
                 raise ConfigError(f"tracker {tracker_name!r} returned {type(action).__name__}, expected Action")
-            if not np.isfinite(action.values).all():
+            if not action.finite:
                 # A tracker that emits NaN/inf has failed: treat it like a blown-up state.
                 diverged, last_valid_row = True, step
                 break
-            scene.set_actuator_mode(action.kind)
-            if action.kind == "targets":
-                targets = np.clip(action.values, lower, upper) if config.clamp_targets_to_limits else action.values
-                data.ctrl[:] = targets
+            if action.kind == "impedance":
+                scene.set_impedance(action.kp, action.kd, action.velocities, action.feedforward)
+                data.ctrl[:] = action.values
             else:
-                data.ctrl[:] = np.clip(action.values, -scene.effort_limits, scene.effort_limits)
+                scene.set_actuator_mode(action.kind)
+                if action.kind == "targets":
+                    targets = np.clip(action.values, lower, upper) if config.clamp_targets_to_limits else action.values
+                    data.ctrl[:] = targets
+                else:
+                    data.ctrl[:] = np.clip(action.values, -scene.effort_limits, scene.effort_limits)
             if assist is not None:
                 wrench = assist.wrench(data, reference.qpos_at(now), reference.qvel_at(now))
                 data.xfrc_applied[root_body] = wrench

@@ -139,6 +139,11 @@ class Reference:
         """Time of the last frame (s); frame k is at k / fps."""
         return (self.num_frames - 1) / self.fps
 
+    @property
+    def grid_dt(self) -> float | None:
+        """The control period the executor tabulated this reference at (:meth:`precompute`), else None."""
+        return self._grid_dt
+
     def frame_times(self) -> np.ndarray:
         return np.arange(self.num_frames, dtype=np.float64) / self.fps
 

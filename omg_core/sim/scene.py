@@ -8,8 +8,10 @@ with one *general* actuator per joint, in qpos joint order, whose force is
 
 With ``gain = Kp, b = (0, −Kp, −Kd)`` and ``ctrl = q_des`` this is exactly the
 paper's PD law evaluated at every physics substep; with ``gain = 1, b = 0`` it
-is a plain torque motor (used for trackers that emit torques). Doing the PD
-inside MuJoCo keeps the substep loop in C (``mj_step(..., nstep)``).
+is a plain torque motor (used for trackers that emit torques); with
+``gain = kp, b = (τ_ff + kd·q̇_des, −kp, −kd)`` and ``ctrl = q_des`` it is the
+G1's low-level motor command (an impedance with feed-forward torque). Doing
+the PD inside MuJoCo keeps the substep loop in C (``mj_step(..., nstep)``).
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ class SimScene:
     kd: np.ndarray
     effort_limits: np.ndarray
     mass: float
-    actuator_mode: Literal["targets", "torques"] = "targets"
+    actuator_mode: Literal["targets", "torques", "impedance"] = "targets"
 
     @property
     def weight(self) -> float:
@@ -65,10 +67,14 @@ class SimScene:
     def timestep(self) -> float:
         return float(self.model.opt.timestep)
 
-    def set_actuator_mode(self, mode: Literal["targets", "torques"]) -> None:
-        """Switch all 29 actuators between PD-to-target and direct torque."""
-        if mode == self.actuator_mode:
+    def set_actuator_mode(self, mode: Literal["targets", "torques", "impedance"]) -> None:
+        """Switch all 29 actuators between PD-to-target, direct torque and impedance (see :meth:`set_impedance`)."""
+        if mode == self.actuator_mode and mode != "impedance":
             return
+        if mode == "impedance":
+            self.actuator_mode = mode  # the gains are written per command by set_impedance
+            return
+        self.model.actuator_biasprm[:, 0] = 0.0
         if mode == "targets":
             self.model.actuator_gainprm[:, 0] = self.kp
             self.model.actuator_biasprm[:, 1] = -self.kp
@@ -80,6 +86,28 @@ class SimScene:
         else:
             raise ValueError(f"actuator mode must be 'targets' or 'torques', got {mode!r}")
         self.actuator_mode = mode
+
+    def set_impedance(
+        self,
+        kp: np.ndarray | None,
+        kd: np.ndarray | None,
+        qd_des: np.ndarray | None,
+        tau_ff: np.ndarray | None,
+    ) -> None:
+        """Actuator parameters for ``τ = τ_ff + kp (ctrl − q) + kd (q̇_des − q̇)`` (``ctrl`` = q_des).
+
+        None: the robot model's gains for kp / kd, zero for q̇_des / τ_ff.
+        """
+        kp = self.kp if kp is None else kp
+        kd = self.kd if kd is None else kd
+        bias = np.zeros(NUM_JOINTS) if tau_ff is None else np.array(tau_ff, dtype=np.float64)
+        if qd_des is not None:
+            bias += kd * qd_des
+        self.model.actuator_gainprm[:, 0] = kp
+        self.model.actuator_biasprm[:, 0] = bias
+        self.model.actuator_biasprm[:, 1] = -kp
+        self.model.actuator_biasprm[:, 2] = -kd
+        self.actuator_mode = "impedance"
 
     # qpos36 <-> MjData
 

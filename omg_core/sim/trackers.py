@@ -8,7 +8,12 @@ simulator state and the reference, and returns an :class:`Action`:
   ``τ = Kp (q_des − q) − Kd q̇`` clipped to the effort limits, with the
   robot model's gains;
 - ``Action.torques(tau)``: joint torques (29,), clipped to the effort limits
-  and held for the control step.
+  and held for the control step;
+- ``Action.impedance(q_des, qd_des, tau_ff, kp, kd)``: the motor command of the
+  G1's low-level interface, ``τ = τ_ff + kp (q_des − q) + kd (q̇_des − q̇)``
+  evaluated at every physics substep and clipped to the effort limits
+  (``kp``/``kd`` default to the robot model's gains). Model-based trackers
+  use it to add joint feedback between their control updates.
 
 Learned trackers (e.g. an ONNX policy with its own observation builder)
 usually emit *normalized* actions; :meth:`Action.from_normalized` applies the
@@ -58,16 +63,40 @@ DEFAULT_ACTION_CLIP = 10.0  # paper, app/data_details: actions are clipped to ±
 class Action:
     """One control step's command for the 29 actuated joints (qpos joint order)."""
 
-    kind: Literal["targets", "torques"]
-    values: np.ndarray  # (29,) float64: rad for targets, N·m for torques
+    kind: Literal["targets", "torques", "impedance"]
+    values: np.ndarray  # (29,) float64: rad for targets and impedance (q_des), N·m for torques
+    # impedance only, each (29,) float64 (None: the robot model's gains for kp / kd, zeros otherwise)
+    velocities: np.ndarray | None = None  # q̇_des (rad/s)
+    feedforward: np.ndarray | None = None  # τ_ff (N·m)
+    kp: np.ndarray | None = None  # N·m/rad
+    kd: np.ndarray | None = None  # N·m·s/rad
 
     def __post_init__(self) -> None:
         values = np.asarray(self.values, dtype=np.float64)
         if values.shape != (NUM_JOINTS,):
             raise ValueError(f"Action.values must have shape ({NUM_JOINTS},), got {values.shape}")
-        if self.kind not in ("targets", "torques"):
-            raise ValueError(f"Action.kind must be 'targets' or 'torques', got {self.kind!r}")
+        if self.kind not in ("targets", "torques", "impedance"):
+            raise ValueError(f"Action.kind must be 'targets', 'torques' or 'impedance', got {self.kind!r}")
         object.__setattr__(self, "values", values)
+        extras = ("velocities", "feedforward", "kp", "kd")
+        for name in extras:
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if self.kind != "impedance":
+                raise ValueError(f"Action.{name} only applies to kind 'impedance', not {self.kind!r}")
+            array = np.asarray(value, dtype=np.float64)
+            if array.shape != (NUM_JOINTS,):
+                raise ValueError(f"Action.{name} must have shape ({NUM_JOINTS},), got {array.shape}")
+            if name in ("kp", "kd") and (array < 0).any():
+                raise ValueError(f"Action.{name} must be >= 0")
+            object.__setattr__(self, name, array)
+
+    @property
+    def finite(self) -> bool:
+        """All command values are finite (a NaN/inf command ends the rollout)."""
+        arrays = [self.values] + [a for a in (self.velocities, self.feedforward, self.kp, self.kd) if a is not None]
+        return all(bool(np.isfinite(a).all()) for a in arrays)
 
     @classmethod
     def targets(cls, q_des: np.ndarray) -> Action:
@@ -78,6 +107,24 @@ class Action:
     def torques(cls, tau: np.ndarray) -> Action:
         """Joint torques (N·m), clipped to the effort limits by the executor."""
         return cls("torques", tau)
+
+    @classmethod
+    def impedance(
+        cls,
+        q_des: np.ndarray,
+        qd_des: np.ndarray | None = None,
+        tau_ff: np.ndarray | None = None,
+        kp: np.ndarray | None = None,
+        kd: np.ndarray | None = None,
+    ) -> Action:
+        """Motor command ``τ = τ_ff + kp (q_des − q) + kd (q̇_des − q̇)``, evaluated every physics substep.
+
+        q_des / qd_des / tau_ff: (29,) rad, rad/s (default 0), N·m (default 0);
+        kp / kd: (29,) gains (default: the robot model's). The joint range does
+        not clip ``q_des`` here: with feed-forward torque and velocity the
+        target is a point on a trajectory, not a posture.
+        """
+        return cls("impedance", q_des, velocities=qd_des, feedforward=tau_ff, kp=kp, kd=kd)
 
     @classmethod
     def from_normalized(
