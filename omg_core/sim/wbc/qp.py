@@ -47,23 +47,38 @@ class TaskSet:
     """Accumulates weighted least-squares tasks ``w ‖A x − b‖²`` into ``½ xᵀ P x + qᵀ x``."""
 
     size: int
+    record: bool = False  # keep every task (name, A, b, weights) for diagnostics
     P: np.ndarray = field(init=False)
     q: np.ndarray = field(init=False)
+    terms: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = field(init=False, default_factory=list)
 
     def __post_init__(self) -> None:
         self.P = np.zeros((self.size, self.size))
         self.q = np.zeros(self.size)
 
-    def add(self, A: np.ndarray, b: np.ndarray, weight: float | np.ndarray) -> None:
+    def residuals(self, x: np.ndarray) -> dict[str, float]:
+        """Weighted squared residual of every recorded task at ``x``, summed per name."""
+        out: dict[str, float] = {}
+        for name, A, b, weight in self.terms:
+            out[name] = out.get(name, 0.0) + float(weight @ (A @ x - b) ** 2)
+        return out
+
+    def add(self, A: np.ndarray, b: np.ndarray, weight: float | np.ndarray, name: str = "") -> None:
         """Add ``Σ_i weight_i (A_i x − b_i)²`` (row weights broadcast)."""
         weight = np.broadcast_to(np.asarray(weight, dtype=np.float64), b.shape)
+        if self.record:
+            self.terms.append((name, A.copy(), b.copy(), weight.copy()))
         weighted = A * weight[:, None]
         self.P += 2.0 * A.T @ weighted
         self.q -= 2.0 * weighted.T @ b
 
-    def add_rows(self, columns: np.ndarray, b: np.ndarray, weight: float | np.ndarray) -> None:
+    def add_rows(self, columns: np.ndarray, b: np.ndarray, weight: float | np.ndarray, name: str = "") -> None:
         """A task on single variables: ``Σ_i w_i (x[columns_i] − b_i)²`` (no dense A needed)."""
         weight = np.broadcast_to(np.asarray(weight, dtype=np.float64), b.shape)
+        if self.record:
+            A = np.zeros((len(b), self.size))
+            A[np.arange(len(b)), columns] = 1.0
+            self.terms.append((name, A, b.copy(), weight.copy()))
         self.P[columns, columns] += 2.0 * weight
         self.q[columns] -= 2.0 * weight * b
 

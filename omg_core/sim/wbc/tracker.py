@@ -45,6 +45,7 @@ from omg_core.sim.trackers import Action
 from omg_core.sim.wbc.plan import ContactScheduleConfig, ReferencePlan, build_plan
 from omg_core.sim.wbc.qp import SOLVERS, QPProblem, QPSolution, TaskSet, skew, solve_qp
 from omg_core.sim.wbc.robot import NUM_JOINTS, RobotIndex
+from omg_core.sim.wbc.support import clamp_to_polygon, convex_hull, polygon_margin
 
 if TYPE_CHECKING:
     from omg_core.sim.reference import Reference
@@ -73,6 +74,12 @@ class WBCConfig(BaseModel):
     liftoff_capture_margin_m: float | None = Field(
         0.03, description="lift a loaded foot only when the capture point is over the other sole (+margin); None: off"
     )
+    com_support_margin_m: float | None = Field(
+        0.02, description="keep the CoM target this far inside the robot's support polygon; None: no clamp"
+    )
+    corner_contact_height_m: float = Field(
+        0.01, gt=0.0, description="a sole corner of a contact foot pushes only when it is this close to the floor"
+    )
     friction_scale: float = Field(1.0, gt=0.0, le=1.0, description="multiplies the model's μ (1: as modelled)")
     torque_margin: float = Field(0.95, gt=0.0, le=1.0, description="QP torque limit = margin × effort limit")
     smoothing_window_s: float = Field(0.2, ge=0.0, description="Savitzky-Golay window of the reference derivatives")
@@ -90,6 +97,7 @@ class WBCConfig(BaseModel):
     foot_flat_kp: float = Field(50.0, ge=0.0, description="contact feet: angular acceleration toward a flat sole")
     # task weights
     weight_legs: float = Field(1.0, ge=0.0)
+    weight_stance_legs: float = Field(0.05, ge=0.0, description="joint task of legs whose foot is in contact")
     weight_waist: float = Field(2.0, ge=0.0)
     weight_arms: float = Field(2.0, ge=0.0)
     weight_pelvis_rot: float = Field(20.0, ge=0.0)
@@ -101,13 +109,14 @@ class WBCConfig(BaseModel):
     swing_kd: float = Field(20.0, ge=0.0)
     weight_swing: float = Field(5.0, ge=0.0, description="swing feet toward the reference's (re-anchored) feet")
     weight_swing_rot: float = Field(1.0, ge=0.0)
+    weight_foot_flat: float = Field(20.0, ge=0.0, description="turning a foot that stands on an edge flat")
     weight_contact: float = Field(1e3, ge=0.0, description="contact feet's zero-acceleration task")
     weight_force: float = Field(1e-6, ge=0.0, description="on (f / body weight)²... per N²")
     weight_torque: float = Field(1e-2, ge=0.0, description="on (τ / effort limit)²")
     weight_qacc: float = Field(1e-5, ge=0.0)
     # re-anchoring and command
     anchor_reference: bool = Field(True, description="move pelvis / CoM targets onto the robot's stance feet")
-    anchor_time_constant_s: float = Field(0.1, gt=0.0)
+    anchor_time_constant_s: float = Field(0.2, gt=0.0, description="low-pass of the re-anchored targets")
 
 
 class WholeBodyQP:
@@ -136,6 +145,7 @@ class WholeBodyQP:
         self.floating = np.arange(robot.root_dof, robot.root_dof + 6)
         self.mu = robot.friction * config.friction_scale / math.sqrt(2.0)  # inscribed pyramid per foot
         self.tau_max = robot.effort * config.torque_margin
+        self.record = False  # diagnostics: keep the last build's tasks (layout["tasks"])
 
     # ------------------------------------------------------------------ state
     def update(self, data: mujoco.MjData) -> None:
@@ -168,10 +178,11 @@ class WholeBodyQP:
     def sole_points(self) -> np.ndarray:
         return self.robot.sole_points(self.data)
 
-    def foot_jacobian(self, foot: int) -> tuple[np.ndarray, np.ndarray]:
-        """(6, nv) Jacobian of the foot body origin [linear; angular] (world) and its bias acceleration J̇ q̇ (6,)."""
+    def foot_jacobian(self, foot: int, point: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(6, nv) Jacobian [linear; angular] (world) of ``point`` on the foot (default: the body origin)
+        and its bias acceleration J̇ q̇ (6,)."""
         body = int(self.robot.foot_bodies[foot])
-        point = self.data.xpos[body]
+        point = self.data.xpos[body] if point is None else point
         mujoco.mj_jac(self.model, self.data, self._jacp, self._jacr, point, body)
         mujoco.mj_jacDot(self.model, self.data, self._jacp_dot, self._jacr_dot, point, body)
         jac = np.vstack([self._jacp, self._jacr])
@@ -190,23 +201,24 @@ class WholeBodyQP:
         qacc_des: np.ndarray,
         com_acc_des: np.ndarray,
         angmom_rate_des: np.ndarray,
-        foot_acc_des: dict[int, np.ndarray] | None = None,
         swing_acc_des: dict[int, np.ndarray] | None = None,
         corners: np.ndarray | None = None,
+        hard_contacts: bool = True,
     ) -> tuple[QPProblem, dict[str, Any]]:
         """The QP for contact ``feet`` (0 left, 1 right) and the task targets.
 
         qacc_des: (nv,) desired accelerations; the root rows are the pelvis task (the tracker
             sets pelvis xy / z / orientation targets there), the joint rows the joint task.
         com_acc_des, angmom_rate_des: (3,) centroidal targets (m/s², N·m).
-        foot_acc_des: per contact foot, its desired 6D acceleration (default 0).
         swing_acc_des: per swing foot, its desired 6D acceleration (a task of weight ``weight_swing``).
         corners: (2, 4) bool, the sole corners that may push (default: all four of each contact foot).
+        hard_contacts: contact feet's accelerations as equalities (else a task of weight ``weight_contact``).
         Returns the problem and its layout (``points``: (n_c, 3) contact points, ``n_f``: force count).
         """
-        config, robot, nv = self.config, self.robot, self.nv
+        config, nv = self.config, self.nv
         points, point_jacs, point_foot = [], [], []
         soles = self.sole_points()
+        robot = self.robot
         for foot in feet:
             for index, corner in enumerate(soles[foot]):
                 if corners is not None and not corners[foot, index]:
@@ -225,14 +237,18 @@ class WholeBodyQP:
         torque_rows = eom[self.actuated]  # τ = torque_rows @ x + h_a
         h_a = self.h[self.actuated]
 
-        tasks = TaskSet(size)
+        tasks = TaskSet(size, record=self.record)
         weights = np.zeros(NUM_JOINTS)
         weights[LEGS], weights[WAIST], weights[ARMS] = config.weight_legs, config.weight_waist, config.weight_arms
-        tasks.add_rows(self.actuated, qacc_des[self.actuated], weights)
+        for foot in feet:
+            # A stance leg's joints follow from the pelvis and the foot on the floor: tracking the reference's
+            # angles too would fight both whenever the robot stands where the reference does not.
+            weights[6 * foot : 6 * foot + 6] = config.weight_stance_legs
+        tasks.add_rows(self.actuated, qacc_des[self.actuated], weights, "joints")
         root = self.floating
-        tasks.add_rows(root[:2], qacc_des[root[:2]], config.weight_pelvis_xy)
-        tasks.add_rows(root[2:3], qacc_des[root[2:3]], config.weight_pelvis_z)
-        tasks.add_rows(root[3:], qacc_des[root[3:]], config.weight_pelvis_rot)
+        tasks.add_rows(root[:2], qacc_des[root[:2]], config.weight_pelvis_xy, "pelvis_xy")
+        tasks.add_rows(root[2:3], qacc_des[root[2:3]], config.weight_pelvis_z, "pelvis_z")
+        tasks.add_rows(root[3:], qacc_des[root[3:]], config.weight_pelvis_rot, "pelvis_rot")
         if n_c:
             # Centroidal dynamics are linear in f: m c̈ = Σ f + m g, k̇ = Σ (p − c) × f.
             sum_f = np.zeros((3, size))
@@ -241,26 +257,44 @@ class WholeBodyQP:
             for i, point in enumerate(points):
                 sum_f[:, nv + 3 * i : nv + 3 * i + 3] = np.eye(3)
                 moment[:, nv + 3 * i : nv + 3 * i + 3] = skew(point - com)
-            tasks.add(sum_f / mass, com_acc_des - robot.gravity, config.weight_com)
-            tasks.add(moment / mass, angmom_rate_des / mass, config.weight_angmom)
-            tasks.add_rows(np.arange(nv, size), np.zeros(n_f), config.weight_force)
-        tasks.add(torque_rows / self.tau_max[:, None], -h_a / self.tau_max, config.weight_torque)
-        tasks.add_rows(np.arange(nv), np.zeros(nv), config.weight_qacc)
+            tasks.add(sum_f / mass, com_acc_des - robot.gravity, config.weight_com, "com")
+            tasks.add(moment / mass, angmom_rate_des / mass, config.weight_angmom, "angmom")
+            tasks.add_rows(np.arange(nv, size), np.zeros(n_f), config.weight_force, "force")
+        tasks.add(torque_rows / self.tau_max[:, None], -h_a / self.tau_max, config.weight_torque, "torque")
+        tasks.add_rows(np.arange(nv), np.zeros(nv), config.weight_qacc, "qacc")
 
-        # Contact feet do not accelerate (a heavily weighted task, so that the QP stays feasible when the
-        # torque limits and friction cones cannot hold them: it then finds the least-bad motion).
-        foot_acc_des = foot_acc_des or {}
+        # Contact feet do not accelerate: equalities (hard_contacts) or a heavily weighted task. A foot
+        # standing on three or more sole corners is held in 6D; one on an edge or a corner only at the
+        # centre of its corners on the floor, and a softer task turns it flat (it may roll on that edge).
+        contact_rows, contact_rhs = [], []
         for foot in feet:
-            jac, bias = self.foot_jacobian(foot)
-            target = foot_acc_des.get(foot, np.zeros(6))
-            tasks.add(np.hstack([jac, np.zeros((6, n_f))]), target - bias, config.weight_contact)
+            active = soles[foot] if corners is None else soles[foot][corners[foot]]
+            flat_error = _tilt_error(self.data.xmat[robot.foot_bodies[foot]].reshape(3, 3))
+            if len(active) >= 3:
+                jac, bias = self.foot_jacobian(foot)
+                velocity = jac @ self.data.qvel
+                target = -config.foot_kd * velocity
+                target[3:] += config.foot_flat_kp * flat_error
+                contact_rows.append(np.hstack([jac, np.zeros((6, n_f))]))
+                contact_rhs.append(target - bias)
+            else:
+                jac, bias = self.foot_jacobian(foot, active.mean(axis=0))
+                velocity = jac @ self.data.qvel
+                contact_rows.append(np.hstack([jac[:3], np.zeros((3, n_f))]))
+                contact_rhs.append(-config.foot_kd * velocity[:3] - bias[:3])
+                target = config.foot_flat_kp * flat_error - config.foot_kd * velocity[3:]
+                tasks.add(np.hstack([jac[3:], np.zeros((3, n_f))]), target - bias[3:], config.weight_foot_flat, "foot_flat")
+        if not hard_contacts:
+            for rows, rhs in zip(contact_rows, contact_rhs, strict=True):
+                tasks.add(rows, rhs, config.weight_contact, "contact")
+            contact_rows, contact_rhs = [], []
         for foot, target in (swing_acc_des or {}).items():
             jac, bias = self.foot_jacobian(foot)
             weight = np.array([config.weight_swing] * 3 + [config.weight_swing_rot] * 3)
-            tasks.add(np.hstack([jac, np.zeros((6, n_f))]), target - bias, weight)
+            tasks.add(np.hstack([jac, np.zeros((6, n_f))]), target - bias, weight, "swing")
         # Equality: the floating-base rows of the equations of motion.
-        A = eom[root]
-        b = -self.h[root]
+        A = np.vstack([eom[root], *contact_rows])
+        b = np.concatenate([-self.h[root], *contact_rhs])
 
         # Inequalities: torque limits, then per contact point 4 friction-pyramid faces and f_z >= 0.
         G_rows = [torque_rows, -torque_rows]
@@ -279,7 +313,13 @@ class WholeBodyQP:
             G_rows.append(friction)
             h_rows.append(np.zeros(5 * n_c))
         problem = QPProblem(P=tasks.P, q=tasks.q, A=A, b=b, G=np.vstack(G_rows), h=np.concatenate(h_rows))
-        layout = {"points": np.asarray(points).reshape(n_c, 3), "n_f": n_f, "torque_rows": torque_rows, "h_a": h_a}
+        layout = {
+            "points": np.asarray(points).reshape(n_c, 3),
+            "n_f": n_f,
+            "torque_rows": torque_rows,
+            "h_a": h_a,
+            "tasks": tasks if self.record else None,
+        }
         return problem, layout
 
     def solve(self, problem: QPProblem) -> QPSolution:
@@ -346,6 +386,8 @@ class WBCTracker:
             model, self._qp.robot, reference, dt, self.config.contacts, self.config.smoothing_window_s
         )
         self._offsets: dict[str, np.ndarray] = {}
+        self._offset_rates: dict[str, np.ndarray] = {}
+        self._com_clamped = False
         self._stats = {"steps": 0, "qp_failures": 0, "qp_time_s": 0.0, "contact_steps": 0, "flight_steps": 0}
 
     def act(self, model: mujoco.MjModel, data: mujoco.MjData, reference: Reference, time: float) -> Action:
@@ -359,15 +401,17 @@ class WBCTracker:
         grounded = soles[:, :, 2] < config.robot_contact_height_m  # (2, 4) robot sole corners on the floor
         planned = plan.contact[k] if plan.contact[k].any() else np.ones(2, dtype=bool)  # reference flight: stay put
         feet = [foot for foot in (0, 1) if planned[foot] and grounded[foot].any()]
+        support = list(feet)  # the feet the robot should balance on
         if config.liftoff_capture_margin_m is not None and len(feet) == 1:
             # Lift a loaded foot only once the robot can balance on the other one: its capture point
-            # (the CoM plus velocity / ω) over that sole. Otherwise keep it down; the robot steps late.
+            # (the CoM plus velocity / ω) over that sole. Until then it stays a contact (the robot steps
+            # late) while the CoM target moves over the stance foot.
             other = 1 - feet[0]
             if grounded[other].any() and not self._capturable(qp, soles[feet[0]]):
                 feet = sorted([*feet, other])
                 self._stats["delayed_liftoff_steps"] = self._stats.get("delayed_liftoff_steps", 0) + 1
         ref_pelvis, ref_com = plan.qpos[k, :3], plan.com[k]
-        stance_shift = self._anchor(feet, soles, plan.soles[k], {"pelvis": ref_pelvis, "com": ref_com})
+        stance_shift = self._anchor(feet, support, soles, plan.soles[k], {"pelvis": ref_pelvis, "com": ref_com})
 
         q, v = qp.data.qpos, qp.data.qvel
         ref_q, ref_v, ref_a = plan.qpos[k], plan.qvel[k], plan.qacc[k]
@@ -382,7 +426,9 @@ class WBCTracker:
         target_pos = ref_pelvis + self._offsets["pelvis"]
         lin = robot.root_dof
         qacc_des[lin : lin + 3] = (
-            ref_a[:3] + config.pelvis_pos_kp * (target_pos - root_q[:3]) + config.pelvis_pos_kd * (ref_v[:3] - root_v[:3])
+            ref_a[:3]
+            + config.pelvis_pos_kp * (target_pos - root_q[:3])
+            + config.pelvis_pos_kd * (ref_v[:3] + self._offset_rates["pelvis"] - root_v[:3])
         )
         error = np.empty(3)
         mujoco.mju_subQuat(error, ref_q[3:7], root_q[3:7])  # pelvis-frame rotation vector
@@ -390,19 +436,14 @@ class WBCTracker:
             ref_a[3:6] + config.pelvis_rot_kp * error + config.pelvis_rot_kd * (ref_v[3:6] - root_v[3:6])
         )
         com_target = ref_com + self._offsets["com"]
-        com_acc_des = (
-            plan.com_acc[k] + config.com_kp * (com_target - qp.com) + config.com_kd * (plan.com_vel[k] - qp.com_vel)
-        )
+        com_vel_target = plan.com_vel[k] + self._offset_rates["com"]
+        com_acc_ff = plan.com_acc[k].copy()
+        if self._com_clamped:
+            # The reference's CoM is past the robot's support: hold the target on its edge.
+            com_vel_target[:2] = 0.0
+            com_acc_ff[:2] = 0.0
+        com_acc_des = com_acc_ff + config.com_kp * (com_target - qp.com) + config.com_kd * (com_vel_target - qp.com_vel)
         angmom_rate_des = config.angmom_kd * (plan.angmom[k] - qp.angmom)
-        foot_acc = {}
-        for foot in feet:
-            jac, _ = qp.foot_jacobian(foot)
-            velocity = jac @ v  # (6,) world linear and angular velocity of the foot
-            acc = -config.foot_kd * velocity
-            # Stance feet go flat on the floor (mocap soles are often tilted a few degrees).
-            acc[3:] += config.foot_flat_kp * _tilt_error(qp.data.xmat[robot.foot_bodies[foot]].reshape(3, 3))
-            foot_acc[foot] = acc
-
         swing = {}
         if config.weight_swing > 0:
             for foot in (0, 1):
@@ -424,8 +465,19 @@ class WBCTracker:
                 acc[3:] = config.swing_kp * rot_err - config.swing_kd * velocity[3:]
                 swing[foot] = acc
         begin = _time.perf_counter()
-        problem, layout = qp.build(feet, qacc_des, com_acc_des, angmom_rate_des, foot_acc, swing)
+        corners = soles[:, :, 2] < config.corner_contact_height_m  # (2, 4) corners that can push
+        for foot in feet:
+            if not corners[foot].any():
+                corners[foot, np.argmin(soles[foot, :, 2])] = True
+        problem, layout = qp.build(feet, qacc_des, com_acc_des, angmom_rate_des, swing, corners=corners)
         solution = qp.solve(problem)
+        if not solution.ok and feet:
+            # Torque limits and friction cannot hold the feet still: find the least-bad motion instead.
+            self._stats["soft_contact_steps"] = self._stats.get("soft_contact_steps", 0) + 1
+            problem, layout = qp.build(
+                feet, qacc_des, com_acc_des, angmom_rate_des, swing, corners=corners, hard_contacts=False
+            )
+            solution = qp.solve(problem)
         self._stats["qp_time_s"] += _time.perf_counter() - begin
         self._stats["steps"] += 1
         self._stats["contact_steps" if feet else "flight_steps"] += 1
@@ -448,6 +500,14 @@ class WBCTracker:
                     "pelvis_err": (target_pos - root_q[:3]).tolist(),
                     "rot_err": error.tolist(),
                     "anchor": self._offsets["com"].tolist(),
+                    "qacc": qacc.copy(),
+                    "qvel": v.copy(),
+                    "com_target": com_target.copy(),
+                    "com_acc_des": com_acc_des.copy(),
+                    "com_acc_qp": forces.sum(axis=0) / robot.mass + robot.gravity,
+                    "rot_des": qacc_des[lin + 3 : lin + 6].copy(),
+                    "corners": corners.copy(),
+                    "com": qp.com.copy(),
                 }
             )
         if config.command == "torques":
@@ -468,23 +528,20 @@ class WBCTracker:
 
     # ------------------------------------------------------------------ helpers
     def _capturable(self, qp: WholeBodyQP, sole: np.ndarray) -> bool:
-        """Whether the instantaneous capture point lies over the sole rectangle ``sole`` (4, 3), with margin."""
+        """Whether the instantaneous capture point is over the sole ``sole`` (4, 3), within the margin."""
         com, vel = qp.com, qp.com_vel
         height = max(float(com[2] - sole[:, 2].mean()), 0.1)
         omega = math.sqrt(-float(qp.robot.gravity[2]) / height)
         capture = com[:2] + vel[:2] / omega
-        centre = sole[:, :2].mean(axis=0)
-        forward = (sole[0, :2] + sole[1, :2] - sole[2, :2] - sole[3, :2]) / 2  # heel -> toe
-        side = (sole[0, :2] + sole[3, :2] - sole[1, :2] - sole[2, :2]) / 2  # right -> left
-        margin = float(self.config.liftoff_capture_margin_m or 0.0)
-        offset = capture - centre
-        half_length, half_width = np.linalg.norm(forward) / 2, np.linalg.norm(side) / 2
-        along = abs(float(offset @ forward)) / max(2 * half_length, 1e-9)
-        across = abs(float(offset @ side)) / max(2 * half_width, 1e-9)
-        return along <= half_length + margin and across <= half_width + margin
+        return polygon_margin(convex_hull(sole), capture) >= -float(self.config.liftoff_capture_margin_m or 0.0)
 
     def _anchor(
-        self, feet: list[int], soles: np.ndarray, ref_soles: np.ndarray, points: dict[str, np.ndarray]
+        self,
+        feet: list[int],
+        support: list[int],
+        soles: np.ndarray,
+        ref_soles: np.ndarray,
+        points: dict[str, np.ndarray],
     ) -> np.ndarray:
         """Update the low-passed offsets that put reference ``points`` on the robot's support; returns the
         stance shift (robot stance sole centre − reference's) for swing-foot targets.
@@ -495,8 +552,12 @@ class WBCTracker:
         """
         if not self._offsets:
             self._offsets = {name: np.zeros(3) for name in points}
+            self._offset_rates = {name: np.zeros(3) for name in points}
             self._stance_shift = np.zeros(3)
+        self._com_clamped = False
         if not self.config.anchor_reference or not feet:
+            for rate in self._offset_rates.values():
+                rate[:] = 0.0
             return self._stance_shift  # flight, or anchoring off: hold
         robot_centre = soles.mean(axis=1)  # (2, 3) sole centres
         ref_centre = ref_soles.mean(axis=1)
@@ -520,8 +581,19 @@ class WBCTracker:
                 across = (point - r0)[:2] - along * axis
                 mapped = p0[:2] + along * (p1 - p0)[:2] + across
                 targets[name] = np.append(mapped - point[:2], vertical)
+        margin = self.config.com_support_margin_m
+        if margin is not None and support and "com" in points:
+            # The CoM target stays over the feet the robot balances on (a missed or shorter step would
+            # otherwise leave it past them); the low-pass below makes the weight shift gradual.
+            polygon = convex_hull(soles[support].reshape(-1, 3))
+            mapped = points["com"] + targets["com"]
+            clamped = clamp_to_polygon(polygon, mapped[:2], margin)
+            self._com_clamped = bool(np.linalg.norm(clamped - mapped[:2]) > 1e-4)
+            targets["com"] = np.append(clamped - points["com"][:2], targets["com"][2])
         for name, target in targets.items():
-            self._offsets[name] += alpha * (target - self._offsets[name])
+            step = alpha * (target - self._offsets[name])
+            self._offsets[name] += step
+            self._offset_rates[name] = step / self._dt
         self._stance_shift += alpha * (shift - self._stance_shift)
         return self._stance_shift
 
