@@ -2,6 +2,7 @@
 
     python benchmarks/sim.py speed [--workers 2] [--clips 6] [--seconds 8] [--json]
     python benchmarks/sim.py keep-rate [--caps 0,0.05,0.1,0.2,0.3,0.5] [--workers 2] [--json]
+    python benchmarks/sim.py trackers [--variants pd,wbc,holosoma-ppo,...] [--out FILE.json] [--json]
     python benchmarks/sim.py feasibility [--seconds 20] [--json]
 
 ``speed`` reports seconds of motion executed per wall-clock second (the
@@ -11,7 +12,11 @@ and, as an upper bound for the physics alone, ``mujoco.rollout`` driving the
 same PD targets open loop. ``keep-rate`` executes every g1-moves clip with the
 plain PD tracker and with the root assist at several caps and reports how
 many pass the paper's fall rule (and the assist actually used).
-``feasibility`` scores every real clip and two impossible edits of it
+``trackers`` executes every clip, full length, with each tracker variant
+(PD, PD + root assist, ``wbc``, the ``holosoma`` policies and their
+variants) and reports clips kept, time to the first fall, MPJPE and root
+drift on kept clips, joint-limit and torque-saturation shares and the speed
+per core. ``feasibility`` scores every real clip and two impossible edits of it
 (floated 15 cm, leaned 25°; see ``omg_core.sim.perturb``) with the
 tracker-free feasibility score and reports how well the score separates them.
 
@@ -269,6 +274,141 @@ def run_keep_rate(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+# --------------------------------------------------------------------------- trackers
+
+# name -> (tracker, tracker options, root-assist cap or None)
+TRACKER_VARIANTS: dict[str, tuple[str, dict[str, Any], float | None]] = {
+    "pd": ("pd", {}, None),
+    "pd+assist0.3": ("pd", {}, 0.3),
+    "wbc": ("wbc", {}, None),
+    "wbc-torques": ("wbc", {"command": "torques"}, None),
+    "holosoma-ppo": ("holosoma", {"policy": "ppo"}, None),
+    "holosoma-fastsac": ("holosoma", {"policy": "fastsac"}, None),
+    "holosoma-ppo+heading": ("holosoma", {"policy": "ppo", "heading_correction_gain": 0.5}, None),
+    "holosoma-ppo+wbc": ("holosoma", {"policy": "ppo", "balance": "wbc"}, None),
+}
+DEFAULT_VARIANTS = "pd,pd+assist0.3,wbc,holosoma-ppo,holosoma-fastsac,holosoma-ppo+heading,holosoma-ppo+wbc"
+
+
+def _tracker_init(robot_path: str | None) -> None:
+    global _keep_executor
+    from omg_core.sim.executor import Executor, ExecutorConfig
+    from omg_core.sim.trackers import available_trackers, register_tracker
+
+    if "holosoma" not in available_trackers():
+        # The plugin registers through its entry point once omg is (re)installed; register it here otherwise.
+        from omg_trackers.holosoma import create_holosoma_tracker
+
+        register_tracker("holosoma", create_holosoma_tracker)
+    _keep_executor = Executor(_robot(robot_path), ExecutorConfig(stop_on_reject=True))
+
+
+def _tracker_run(variant: str, name: str, qpos: np.ndarray, fps: float) -> dict[str, Any]:
+    from omg_core.sim.report import tracking_report
+
+    assert _keep_executor is not None
+    tracker, options, cap = TRACKER_VARIANTS[variant]
+    cpu = time.process_time()
+    result = _keep_executor.run(qpos, fps, tracker, root_assist=cap, tracker_options=options or None)
+    cpu = time.process_time() - cpu
+    row: dict[str, Any] = {
+        "variant": variant,
+        "clip": name,
+        "kept": result.kept,
+        "reason": result.screen.reason,
+        "fall_time_s": None if result.fall_frame is None else result.fall_frame / fps,
+        "duration_s": (qpos.shape[0] - 1) / fps,
+        "simulated_s": result.sim_time_s,
+        "cpu_s": cpu,
+        "joint_limit_share": result.joint_limit_share,
+        "torque_saturation_share": result.torque_saturation_share,
+        "assist_force_mean_bw": result.summary()["assist_force_mean_bw"],
+    }
+    if result.kept:
+        metrics = tracking_report(result, _keep_executor.robot)["metrics"]
+        row["mpjpe_mm"] = metrics["mpjpe_mm"]
+        row["g_mpjpe_mm"] = metrics["g_mpjpe_mm"]
+        drift = np.linalg.norm(result.qpos[:, :2].astype(np.float64) - result.reference_qpos[:, :2], axis=1)
+        row["root_drift_final_m"] = float(drift[-1])
+        row["root_drift_max_m"] = float(np.max(drift))
+    return row
+
+
+def _median(values: list[float]) -> float | None:
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(statistics.median(values)) if values else None
+
+
+def summarize_variant(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per-tracker totals of :func:`_tracker_run` rows (kept clips, falls, tracking, limits, speed)."""
+    kept = [row for row in rows if row["kept"]]
+    falls = [row["fall_time_s"] for row in rows if row["fall_time_s"] is not None]
+    simulated = sum(row["simulated_s"] for row in rows)
+    cpu = sum(row["cpu_s"] for row in rows)
+    weights = [row["simulated_s"] for row in rows]
+    return {
+        "kept": len(kept),
+        "clips": len(rows),
+        "fall_time_s_median": _median(falls),
+        "mpjpe_mm_median_kept": _median([row.get("mpjpe_mm") for row in kept]),
+        "g_mpjpe_mm_median_kept": _median([row.get("g_mpjpe_mm") for row in kept]),
+        "root_drift_final_m_median_kept": _median([row.get("root_drift_final_m") for row in kept]),
+        # Shares pooled over every simulated second of every clip.
+        "joint_limit_share": float(np.average([row["joint_limit_share"] for row in rows], weights=weights)),
+        "torque_saturation_share": float(
+            np.average([row["torque_saturation_share"] or 0.0 for row in rows], weights=weights)
+        ),
+        "simulated_s": simulated,
+        "realtime_factor_per_core": simulated / cpu if cpu > 0 else None,
+    }
+
+
+def run_trackers(args: argparse.Namespace) -> dict[str, Any]:
+    clips = _clips(args.clips, args.seconds)
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in TRACKER_VARIANTS]
+    if unknown:
+        sys.exit(f"error: unknown variant(s) {unknown}; known: {', '.join(TRACKER_VARIANTS)}")
+    jobs = [(variant, name, qpos, fps) for variant in variants for name, qpos, fps in clips]
+    # Longest clips first, so that the pool does not end waiting on one of them.
+    jobs.sort(key=lambda job: -job[2].shape[0])
+    start = time.perf_counter()
+    with concurrent.futures.ProcessPoolExecutor(
+        args.workers, mp_context=_SPAWN, initializer=_tracker_init, initargs=(args.robot,)
+    ) as pool:
+        rows = list(pool.map(_tracker_run, *zip(*jobs, strict=True)))
+    wall = time.perf_counter() - start
+    per_variant = {}
+    for variant in variants:
+        subset = sorted((row for row in rows if row["variant"] == variant), key=lambda row: row["clip"])
+        per_variant[variant] = summarize_variant(subset)
+    return {
+        "benchmark": "sim-trackers",
+        "robot": str(_robot(args.robot).mjcf_path),
+        "rule": "fall if h<0.20 or tilt>85 or (h<0.35 and tilt>60) for >=10 frames at 30 FPS; non-finite rejects",
+        "variants": {name: {"tracker": t, "options": o, "root_assist": c} for name, (t, o, c) in TRACKER_VARIANTS.items()
+                     if name in variants},
+        "seconds_per_clip": args.seconds,
+        "wall_s": wall,
+        "per_variant": per_variant,
+        "per_clip": sorted(rows, key=lambda row: (row["variant"], row["clip"])),
+    }
+
+
+def _print_trackers(report: dict[str, Any]) -> None:
+    print(f"robot {report['robot']}  ({report['wall_s']:.0f} s)")
+    for variant, row in report["per_variant"].items():
+        def fmt(value: float | None, digits: int = 1) -> str:
+            return "-" if value is None else f"{value:.{digits}f}"
+
+        print(
+            f"  {variant:<22} kept {row['kept']:2d}/{row['clips']}  first fall median {fmt(row['fall_time_s_median'])} s  "
+            f"MPJPE {fmt(row['mpjpe_mm_median_kept'], 0)} mm  drift {fmt(row['root_drift_final_m_median_kept'], 2)} m  "
+            f"J-limit {100 * row['joint_limit_share']:.1f} %  τ-sat {100 * row['torque_saturation_share']:.1f} %  "
+            f"{fmt(row['realtime_factor_per_core'])}x real time per core"
+        )
+
+
 # --------------------------------------------------------------------------- feasibility
 
 
@@ -382,19 +522,27 @@ def main(argv: list[str] | None = None) -> int:
     keep.add_argument("--clips", type=int, default=None, help="only this many clips (default: all 52)")
     keep.add_argument("--seconds", type=float, default=None, help="only the first SECONDS of each clip")
     keep.add_argument("--per-clip", action="store_true", help="include one row per clip and cap in --json")
+    trackers = sub.add_parser("trackers", help="real clips kept by each tracker (pd, assist, wbc, holosoma, ...)")
+    trackers.add_argument("--variants", default=DEFAULT_VARIANTS, help=f"comma list of {', '.join(TRACKER_VARIANTS)}")
+    trackers.add_argument("--clips", type=int, default=None, help="only this many clips (default: all 52)")
+    trackers.add_argument("--seconds", type=float, default=None, help="only the first SECONDS of each clip")
+    trackers.add_argument("--out", default=None, help="also write the full report (per clip) to this JSON file")
     feasible = sub.add_parser("feasibility", help="tracker-free feasibility of real clips vs impossible edits")
     feasible.add_argument("--clips", type=int, default=None, help="only this many clips (default: all 52)")
     feasible.add_argument("--seconds", type=float, default=20.0, help="only the first SECONDS of each clip")
     feasible.add_argument("--per-clip", action="store_true")
-    for command in (speed, keep, feasible):
+    for command in (speed, keep, trackers, feasible):
         command.add_argument("--workers", type=int, default=2)
         command.add_argument("--robot", default=None, help="MJCF (default: the G1 shipped with omg)")
         command.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     runners = {"speed": (run_speed, _print_speed), "keep-rate": (run_keep_rate, _print_keep)}
     runners["feasibility"] = (run_feasibility, _print_feasibility)
+    runners["trackers"] = (run_trackers, _print_trackers)
     run, show = runners[args.command]
     report = run(args)
+    if getattr(args, "out", None):
+        Path(args.out).write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
     if args.json:
         print(json.dumps(report, indent=2))
     else:

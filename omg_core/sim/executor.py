@@ -179,6 +179,19 @@ class ExecutionResult:
         return np.linalg.norm(self.assist_wrench[:, :3], axis=1) / self.weight_n
 
     @property
+    def torque_saturation_share(self) -> float | None:
+        """Share of simulated control steps that ended with some actuator at its torque limit."""
+        steps = round(self.sim_time_s * self.config.control_hz)
+        saturated = self.extra.get("torque_saturated_steps")
+        return None if saturated is None or steps == 0 else float(saturated) / steps
+
+    @property
+    def joint_limit_share(self) -> float:
+        """Share of simulated frames with some joint outside its range by more than eps."""
+        simulated = max(self.simulated_frames, 1)
+        return float(self.joint_limit_flags[:simulated].mean())
+
+    @property
     def realtime_factor(self) -> float:
         return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else float("inf")
 
@@ -220,6 +233,9 @@ class ExecutionResult:
             "sim_time_s": self.sim_time_s,
             "realtime_factor": self.realtime_factor,
             "physics_steps": self.physics_steps,
+            "torque_saturation_share": self.torque_saturation_share,
+            "joint_limit_share": self.joint_limit_share,
+            "tracker_stats": self.extra.get("tracker"),
         }
 
 
@@ -365,6 +381,7 @@ class Executor:
         criteria = config.criteria
         fall_steps_needed = int(np.ceil(criteria.persist_frames / fps * config.control_hz)) + 1
         consecutive_fall_steps = 0
+        saturated_steps = 0
         root_body = scene.root_body_id
 
         start = _time.perf_counter()
@@ -378,7 +395,7 @@ class Executor:
                 diverged, last_valid_row = True, step
                 break
             if action.kind == "impedance":
-                scene.set_impedance(action.kp, action.kd, action.velocities, action.feedforward)
+                scene.set_impedance(action.kp, action.kd, action.velocities, action.feedforward, action.effort_limits)
                 data.ctrl[:] = action.values
             else:
                 scene.set_actuator_mode(action.kind)
@@ -393,6 +410,9 @@ class Executor:
                 wrenches[step] = wrench
             mujoco.mj_step(model, data, nstep=config.control_substeps)
             control_steps_run += 1
+            # Torque saturation, sampled at the end of each control step (the last substep's actuator forces).
+            limits = model.actuator_forcerange[:, 1]
+            saturated_steps += bool((np.abs(data.actuator_force) >= 0.999 * limits).any())
             if any(data.warning[w].number for w in _BLOWUP_WARNINGS) or not np.isfinite(data.qpos).all():
                 # MuJoCo has reset the state after a blow-up: nothing after ``step`` is valid.
                 diverged, last_valid_row = True, step
@@ -428,6 +448,10 @@ class Executor:
         frame_wrench = wrenches[control_index]
 
         screen_result = screen(executed, self.joint_limits, criteria)
+        extra: dict[str, Any] = {"torque_saturated_steps": saturated_steps}
+        tracker_summary = getattr(tracker_impl, "summary", None)
+        if callable(tracker_summary):
+            extra["tracker"] = tracker_summary()
         return ExecutionResult(
             qpos=executed.astype(np.float32),
             reference_qpos=reference.qpos.astype(np.float32),
@@ -443,6 +467,7 @@ class Executor:
             wall_time_s=wall,
             sim_time_s=control_steps_run * control_dt,
             physics_steps=control_steps_run * config.control_substeps,
+            extra=extra,
         )
 
     def _ground_offset(self, first_frame: np.ndarray, config: ExecutorConfig) -> float:

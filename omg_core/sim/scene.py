@@ -75,6 +75,7 @@ class SimScene:
             self.actuator_mode = mode  # the gains are written per command by set_impedance
             return
         self.model.actuator_biasprm[:, 0] = 0.0
+        self.set_effort_limits(None)
         if mode == "targets":
             self.model.actuator_gainprm[:, 0] = self.kp
             self.model.actuator_biasprm[:, 1] = -self.kp
@@ -87,17 +88,25 @@ class SimScene:
             raise ValueError(f"actuator mode must be 'targets' or 'torques', got {mode!r}")
         self.actuator_mode = mode
 
+    def set_effort_limits(self, effort_limits: np.ndarray | None) -> None:
+        """Torque bound of the actuators (None: the robot model's)."""
+        limits = self.effort_limits if effort_limits is None else np.asarray(effort_limits, dtype=np.float64)
+        self.model.actuator_forcerange[:, 0] = -limits
+        self.model.actuator_forcerange[:, 1] = limits
+
     def set_impedance(
         self,
         kp: np.ndarray | None,
         kd: np.ndarray | None,
         qd_des: np.ndarray | None,
         tau_ff: np.ndarray | None,
+        effort_limits: np.ndarray | None = None,
     ) -> None:
         """Actuator parameters for ``τ = τ_ff + kp (ctrl − q) + kd (q̇_des − q̇)`` (``ctrl`` = q_des).
 
-        None: the robot model's gains for kp / kd, zero for q̇_des / τ_ff.
+        None: the robot model's gains for kp / kd and torque limits, zero for q̇_des / τ_ff.
         """
+        self.set_effort_limits(effort_limits)
         kp = self.kp if kp is None else kp
         kd = self.kd if kd is None else kd
         bias = np.zeros(NUM_JOINTS) if tau_ff is None else np.array(tau_ff, dtype=np.float64)

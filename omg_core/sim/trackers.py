@@ -22,7 +22,8 @@ default pose and action scale.
 
 The built-in ``"pd"`` tracker emits the reference joint angles as targets
 (no policy, no feedback on the root): exactly the paper's joint-space PD
-tracking controller. Other trackers come from plugins implementing the
+tracking controller. The built-in ``"wbc"`` tracker is a whole-body
+inverse-dynamics QP controller (:mod:`omg_core.sim.wbc`). Other trackers come from plugins implementing the
 ``omg_register_trackers(register)`` hook (see :mod:`omg_core.plugins`) or,
 in-process, from :func:`register_tracker`.
 """
@@ -70,6 +71,7 @@ class Action:
     feedforward: np.ndarray | None = None  # τ_ff (N·m)
     kp: np.ndarray | None = None  # N·m/rad
     kd: np.ndarray | None = None  # N·m·s/rad
+    effort_limits: np.ndarray | None = None  # N·m, |τ| bound of this command (None: the robot model's)
 
     def __post_init__(self) -> None:
         values = np.asarray(self.values, dtype=np.float64)
@@ -78,7 +80,7 @@ class Action:
         if self.kind not in ("targets", "torques", "impedance"):
             raise ValueError(f"Action.kind must be 'targets', 'torques' or 'impedance', got {self.kind!r}")
         object.__setattr__(self, "values", values)
-        extras = ("velocities", "feedforward", "kp", "kd")
+        extras = ("velocities", "feedforward", "kp", "kd", "effort_limits")
         for name in extras:
             value = getattr(self, name)
             if value is None:
@@ -90,12 +92,15 @@ class Action:
                 raise ValueError(f"Action.{name} must have shape ({NUM_JOINTS},), got {array.shape}")
             if name in ("kp", "kd") and (array < 0).any():
                 raise ValueError(f"Action.{name} must be >= 0")
+            if name == "effort_limits" and not (array > 0).all():
+                raise ValueError("Action.effort_limits must be > 0")
             object.__setattr__(self, name, array)
 
     @property
     def finite(self) -> bool:
         """All command values are finite (a NaN/inf command ends the rollout)."""
-        arrays = [self.values] + [a for a in (self.velocities, self.feedforward, self.kp, self.kd) if a is not None]
+        optional = (self.velocities, self.feedforward, self.kp, self.kd, self.effort_limits)
+        arrays = [self.values] + [a for a in optional if a is not None]
         return all(bool(np.isfinite(a).all()) for a in arrays)
 
     @classmethod
@@ -116,15 +121,20 @@ class Action:
         tau_ff: np.ndarray | None = None,
         kp: np.ndarray | None = None,
         kd: np.ndarray | None = None,
+        effort_limits: np.ndarray | None = None,
     ) -> Action:
         """Motor command ``τ = τ_ff + kp (q_des − q) + kd (q̇_des − q̇)``, evaluated every physics substep.
 
         q_des / qd_des / tau_ff: (29,) rad, rad/s (default 0), N·m (default 0);
-        kp / kd: (29,) gains (default: the robot model's). The joint range does
+        kp / kd: (29,) gains (default: the robot model's); effort_limits: (29,)
+        torque bound of this command (default: the robot model's; a learned
+        policy may state the limits it was trained with). The joint range does
         not clip ``q_des`` here: with feed-forward torque and velocity the
         target is a point on a trajectory, not a posture.
         """
-        return cls("impedance", q_des, velocities=qd_des, feedforward=tau_ff, kp=kp, kd=kd)
+        return cls(
+            "impedance", q_des, velocities=qd_des, feedforward=tau_ff, kp=kp, kd=kd, effort_limits=effort_limits
+        )
 
     @classmethod
     def from_normalized(
@@ -188,7 +198,15 @@ class PDTracker:
 
 TrackerFactory = Callable[..., Tracker]
 
-_BUILTIN: dict[str, TrackerFactory] = {"pd": PDTracker}
+
+def _wbc_factory(**options: Any) -> Tracker:
+    """The built-in ``wbc`` whole-body QP controller (:mod:`omg_core.sim.wbc`; imported on first use)."""
+    from omg_core.sim.wbc import WBCTracker
+
+    return WBCTracker(**options)
+
+
+_BUILTIN: dict[str, TrackerFactory] = {"pd": PDTracker, "wbc": _wbc_factory}
 _registry: dict[str, TrackerFactory] = dict(_BUILTIN)
 _registry_lock = threading.Lock()
 

@@ -78,7 +78,10 @@ class WBCConfig(BaseModel):
         0.02, description="keep the CoM target this far inside the robot's support polygon; None: no clamp"
     )
     corner_contact_height_m: float = Field(
-        0.01, gt=0.0, description="a sole corner of a contact foot pushes only when it is this close to the floor"
+        0.05,
+        gt=0.0,
+        description="a sole corner of a contact foot pushes only when it is this close to the floor (a tilted "
+        "stance foot is pressed flat by the floor, so a generous bound measured better than a tight one)",
     )
     friction_scale: float = Field(1.0, gt=0.0, le=1.0, description="multiplies the model's μ (1: as modelled)")
     torque_margin: float = Field(0.95, gt=0.0, le=1.0, description="QP torque limit = margin × effort limit")
@@ -315,6 +318,7 @@ class WholeBodyQP:
         problem = QPProblem(P=tasks.P, q=tasks.q, A=A, b=b, G=np.vstack(G_rows), h=np.concatenate(h_rows))
         layout = {
             "points": np.asarray(points).reshape(n_c, 3),
+            "point_foot": np.asarray(point_foot, dtype=np.int64),
             "n_f": n_f,
             "torque_rows": torque_rows,
             "h_a": h_a,
@@ -374,6 +378,8 @@ class WBCTracker:
         self._plan: ReferencePlan | None = None
         self._stats: dict[str, float] = {}
         self.trace: list[dict[str, Any]] | None = None  # set to [] to record every step (diagnostics)
+        # (29,) joint targets that replace the reference's in the joint task (set per step by a wrapping tracker).
+        self.joint_targets: np.ndarray | None = None
 
     # ------------------------------------------------------------------ Tracker protocol
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData, reference: Reference) -> None:
@@ -417,9 +423,12 @@ class WBCTracker:
         ref_q, ref_v, ref_a = plan.qpos[k], plan.qvel[k], plan.qacc[k]
         qacc_des = np.zeros(qp.nv)
         joints_q, joints_v = q[robot.joint_qpos], v[robot.joint_dof]
-        qacc_des[robot.joint_dof] = (
-            ref_a[6:] + config.joint_kp * (ref_q[7:] - joints_q) + config.joint_kd * (ref_v[6:] - joints_v)
-        )
+        if self.joint_targets is None:
+            qacc_des[robot.joint_dof] = (
+                ref_a[6:] + config.joint_kp * (ref_q[7:] - joints_q) + config.joint_kd * (ref_v[6:] - joints_v)
+            )
+        else:  # another tracker's joint targets (e.g. a learned policy's) as the posture task
+            qacc_des[robot.joint_dof] = config.joint_kp * (self.joint_targets - joints_q) - config.joint_kd * joints_v
         # Pelvis and CoM: the reference's, placed on the robot's support (see _anchor).
         root_q = q[robot.root_qpos : robot.root_qpos + 7]
         root_v = v[robot.root_dof : robot.root_dof + 6]
