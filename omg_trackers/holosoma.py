@@ -49,7 +49,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from omg_core.errors import ConfigError
 from omg_core.plugins import hookimpl
-from omg_core.sim.policy import ObservationLayout, OnnxPolicy, PolicyState, PolicyTracker
+from omg_core.sim.policy import ObservationLayout, OnnxPolicy, PolicyState, PolicyTracker, joint_permutation
 from omg_core.sim.reference import sample_qpos_at
 
 if TYPE_CHECKING:
@@ -177,11 +177,16 @@ class HolosomaWBTTracker(PolicyTracker):
         robot_config = training.get("robot", {})
         names = list(metadata["dof_names"])
         kp = np.asarray(metadata["kp"], dtype=np.float64)
+        by_name = joint_permutation(names)  # the constants below are in the G1 (qpos36) joint order
         default_map = robot_config.get("init_state", {}).get("default_joint_angles")
-        default = (
-            np.array([default_map[name] for name in names]) if isinstance(default_map, dict) else DEFAULT_DOF_ANGLES
-        )
-        effort = np.asarray(robot_config.get("dof_effort_limit_list", TRAINING_EFFORT_LIMITS), dtype=np.float64)
+        if isinstance(default_map, dict):
+            default = np.array([default_map[name] for name in names], dtype=np.float64)
+        else:
+            default = DEFAULT_DOF_ANGLES[by_name]
+        if "dof_effort_limit_list" in robot_config:
+            effort = np.asarray(robot_config["dof_effort_limit_list"], dtype=np.float64)
+        else:
+            effort = TRAINING_EFFORT_LIMITS[by_name]
         control = robot_config.get("control", {})
         if self.config.action_scale != "auto":
             scale: float | np.ndarray = float(self.config.action_scale)

@@ -59,7 +59,9 @@ def filter_command(
         int | None,
         typer.Option("--max-clips", min=1, help="Execute only the first N clips (the rest is left out).", metavar="N"),
     ] = None,
-    tracker: Annotated[str, typer.Option("--tracker", help="Tracker name (built-in: pd; more from plugins).")] = "pd",
+    tracker: Annotated[
+        str, typer.Option("--tracker", help="Tracker name (built-in: wbc, pd = the paper's PD executor; more from plugins).")
+    ] = "wbc",
     full_rollout: Annotated[
         bool,
         typer.Option(

@@ -112,6 +112,14 @@ def evaluate(
         float,
         typer.Option("--upright-tilt", min=1.0, max=180.0, help="Task rollout: upright needs torso tilt at most (deg)."),
     ] = 100.0,
+    closed_loop: Annotated[
+        bool,
+        typer.Option(
+            "--closed-loop",
+            help="Task rollout: the tracker executes every plan (one continuous simulation) and the stream replans "
+            "from the executed state; real clips are executed by the same tracker.",
+        ),
+    ] = False,
     seed: Annotated[int, typer.Option("--seed", help="Seeds the window sample and the generations.")] = 0,
     split: Annotated[str, typer.Option("--split", help="val | train | all")] = "val",
     steps: Annotated[int, typer.Option("--steps", min=1, help="DDIM steps per generation.")] = 50,
@@ -136,7 +144,9 @@ def evaluate(
         ),
     ] = None,
     no_sim: Annotated[bool, typer.Option("--no-sim", help="Skip the tracker (no tracker-executed columns).")] = False,
-    tracker: Annotated[str, typer.Option("--tracker", help="Tracker that executes the motions.")] = "pd",
+    tracker: Annotated[
+        str, typer.Option("--tracker", help="Tracker that executes the motions (built-in: wbc, pd; more from plugins).")
+    ] = "wbc",
     root_assist: Annotated[
         float | None,
         typer.Option("--root-assist", min=0.0, max=1.0, help="Executor root assist, fraction of body weight (aid)."),
@@ -201,6 +211,7 @@ def evaluate(
         rollout_seconds=rollout_seconds,
         execute_seconds=execute_seconds,
         upright=UprightCriteria(pelvis_height_min_m=upright_height, torso_tilt_max_deg=upright_tilt),
+        closed_loop=closed_loop,
     )
     if manifest_only:
         if out is None:

@@ -29,7 +29,9 @@ def track(
             "fraction of body weight (default off).",
         ),
     ] = None,
-    tracker: Annotated[str, typer.Option("--tracker", help="Tracker name (built-in: pd; more from plugins).")] = "pd",
+    tracker: Annotated[
+        str, typer.Option("--tracker", help="Tracker name (built-in: wbc, pd = the paper's PD executor; more from plugins).")
+    ] = "wbc",
     reject_joint_limits: Annotated[
         bool, typer.Option("--reject-joint-limits", help="Also reject when executed joints leave their range.")
     ] = False,
@@ -38,7 +40,7 @@ def track(
     ] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Write the executed motion to this MOTION.npz.")] = None,
 ) -> None:
-    """Execute MOTION with a joint-space PD tracker (50 Hz control, 500 Hz physics) and report the outcome.
+    """Execute MOTION in MuJoCo with a tracker (default wbc; 50 Hz control, 500 Hz physics) and report the outcome.
 
     Fall rule: root height / tilt for >= 10 frames (paper). Joint limits: eps 1e-4 rad.
 

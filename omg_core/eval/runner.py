@@ -127,7 +127,7 @@ class EvalConfig(BaseModel):
         None, description="clamp each step's x0 to the training data's range (None: the model's default)"
     )
     simulate: bool = Field(True, description="execute motions with the tracker (tracker-executed columns)")
-    tracker: str = "pd"
+    tracker: str = "wbc"
     root_assist: float | None = Field(None, gt=0.0, le=1.0, description="executor root assist (aid, not physics)")
     r_precision_batch: int = Field(32, ge=2)
     diversity_pairs: int = Field(300, ge=1)
@@ -141,6 +141,12 @@ class EvalConfig(BaseModel):
         0.5, gt=0.0, description="rollout task: seconds kept of each 2 s plan before replanning"
     )
     upright: UprightCriteria = Field(default_factory=UprightCriteria, description="rollout task: upright thresholds")
+    closed_loop: bool = Field(
+        False,
+        description="rollout task: the tracker executes every plan in one continuous simulation and the stream "
+        "replans from the executed state (the upright columns are then the physics'; real clips are executed "
+        "by the same tracker)",
+    )
 
     @property
     def samples_wanted(self) -> int:
@@ -603,6 +609,9 @@ def _rollout_rows(
     """The rollout task's columns (:mod:`omg_core.eval.rollout`) for the model, the baseline and the real clips."""
     g1, config, fps = rows.g1, rows.config, rows.fps
     frames = generated.shape[1]
+    if config.closed_loop:
+        # The rollouts were executed in physics: compare with real clips executed by the same tracker.
+        real = _executed_sequences(real, rows, "execute real")
     reference, real_details = rollout_metrics(real, g1, fps, config.upright)
     reference["jerk_ratio"] = _ratio(reference["jerk"], reference["jerk"])
     details: dict[str, Any] = {
@@ -618,7 +627,12 @@ def _rollout_rows(
         sequences = [np.asarray(q, dtype=np.float64) for q in motions]
         values, per_sequence = rollout_metrics(sequences, g1, fps, config.upright, expected_frames=expected)
         values["jerk_ratio"] = _ratio(values["jerk"], reference["jerk"])
-        if config.simulate:
+        if config.closed_loop and name == "model":
+            # Already executed: the fall rule on what the tracker did.
+            fallen = [bool(q.shape[0] < 2 or shared.sequence_fallen(q)) for q in sequences]
+            values["fall_rate"] = float(np.mean(fallen))
+            per_sequence["fallen"] = fallen
+        elif config.simulate:
             fallen = _fallen_sequences(sequences, rows, f"simulate {name}")
             values["fall_rate"] = float(np.mean(fallen))
             per_sequence["fallen"] = fallen
@@ -628,13 +642,36 @@ def _rollout_rows(
     per: dict[str, Any] = {}
     metrics = row(generated, "model", frames, per)
     baseline_metrics = None if baseline is None else row(baseline, "baseline", frames, per)
-    if config.simulate:
+    if config.closed_loop:
+        real_fallen = [bool(q.shape[0] < 2 or shared.sequence_fallen(q)) for q in real]
+        reference["fall_rate"] = float(np.mean(real_fallen))
+        real_details["fallen"] = real_fallen
+    elif config.simulate:
         real_fallen = _fallen_sequences(real, rows, "simulate real")
         reference["fall_rate"] = float(np.mean(real_fallen))
         real_details["fallen"] = real_fallen
     per["real"] = real_details
     details["rollout"]["per_sample"] = per
     return metrics, baseline_metrics, reference, details
+
+
+def _executed_sequences(sequences: Sequence[np.ndarray], rows: _RowContext, stage: str) -> list[np.ndarray]:
+    """Each sequence as the tracker executes it (one continuous simulation from its first frame)."""
+    from omg_core.sim.executor import Executor
+
+    executor = Executor(rows.g1)
+    out = []
+    rows.report(stage, 0, len(sequences))
+    begin = time.perf_counter()
+    for position, qpos in enumerate(sequences):
+        if qpos.shape[0] < 2 or not np.isfinite(qpos).all():
+            out.append(np.asarray(qpos, dtype=np.float64))
+        else:
+            result = executor.run(qpos, rows.fps, rows.config.tracker, root_assist=rows.config.root_assist)
+            out.append(result.qpos.astype(np.float64))
+        rows.report(stage, position + 1, len(sequences))
+    rows.simulate_s += time.perf_counter() - begin
+    return out
 
 
 def _fallen_sequences(sequences: Sequence[np.ndarray], rows: _RowContext, stage: str) -> list[bool]:
@@ -885,6 +922,8 @@ def _generate(
                 guidance=config.guidance if inputs else None,
                 execute_seconds=config.execute_seconds if rollout else None,
                 clip_x0=config.clip_x0,
+                closed_loop=rollout and config.closed_loop,
+                tracker=config.tracker,
                 **inputs,
             )
             if motion.num_frames < frames and not rollout:

@@ -632,7 +632,7 @@ class OMG:
         steps: int = 50,
         guidance: GuidanceSpec = None,
         closed_loop: bool = False,
-        tracker: str = "pd",
+        tracker: str = "wbc",
         acceleration: AccelerationConfig | None = None,
         seam_blend_frames: int | None = None,
         ensemble_decay: float | None = None,
@@ -645,8 +645,10 @@ class OMG:
         seconds: total executed duration (default: the timeline's end; with an
             open-ended timeline and no ``seconds`` the stream runs until the caller stops).
         closed_loop: execute each chunk in MuJoCo with ``tracker`` and replan from the
-            executed state instead of the planned one. Each chunk's simulation starts
-            from the last executed pose with the velocity implied by the plan's first frame.
+            executed state instead of the planned one. The chunks are one continuous
+            simulation: each starts from the physics state where the previous one ended
+            (the first from the history's last pose, with the velocity of the plan).
+        tracker: the tracker of the closed loop (default ``wbc``; ``pd`` is the paper's executor).
         seam_blend_frames: override the pipeline's ``seam_blend_frames`` (0: raw plans).
         ensemble_decay: override the pipeline's ``ensemble_decay`` (inf: the newest plan only).
         clip_x0: override the pipeline's ``clip_x0`` (data-range clipping of each step's x0).
@@ -723,6 +725,7 @@ class OMG:
             executor = Executor(self.robot, ExecutorConfig(ground_offset="none"))
 
         frame, index = 0, 0
+        sim_state: np.ndarray | None = None  # the closed loop's physics state between chunks
         plans: list[tuple[int, np.ndarray]] = []  # (start frame, planned qpos) of plans still covering what comes
         while total_frames is None or frame < total_frames:
             plan = self._plan(
@@ -746,8 +749,9 @@ class OMG:
             sim_summary = None
             if executor is not None:
                 reference = np.concatenate([history_qpos[-1:], executed], axis=0)  # (count+1, 36)
-                result = executor.run(reference, fps, tracker)
+                result = executor.run(reference, fps, tracker, initial_state=sim_state)
                 executed = result.qpos[1:].astype(np.float64)
+                sim_state = result.extra["final_state"]
                 sim_summary = result.summary()
             chunk = StreamChunk(
                 index=index,
@@ -782,6 +786,7 @@ class OMG:
         *,
         execute_seconds: float | None = None,
         closed_loop: bool = False,
+        tracker: str = "wbc",
         acceleration: AccelerationConfig | None = None,
         seam_blend_frames: int | None = None,
         ensemble_decay: float | None = None,
@@ -796,6 +801,7 @@ class OMG:
             before replanning (default: the whole horizon).
         closed_loop: execute every plan in MuJoCo and continue from the executed state;
             ``qpos`` is then the executed motion (``features`` stay the plans').
+        tracker: the tracker of the closed loop (default ``wbc``).
         seam_blend_frames: override the pipeline's ``seam_blend_frames`` (0: raw plans).
         ensemble_decay: override the pipeline's ``ensemble_decay`` (plans overlap only with
             ``execute_seconds`` shorter than the horizon).
@@ -829,6 +835,7 @@ class OMG:
                 steps=steps,
                 guidance=guidance,
                 closed_loop=closed_loop,
+                tracker=tracker,
                 acceleration=acceleration,
                 seam_blend_frames=seam_blend_frames,
                 ensemble_decay=ensemble_decay,
@@ -852,6 +859,7 @@ class OMG:
             "fps": fps,
             "history": "stand_qpos" if history is None else f"given ({self.prepare_history(history).shape[0]} frames)",
             "closed_loop": bool(closed_loop),
+            "tracker": tracker if closed_loop else None,
             "acceleration": self.sampler(acc).describe(),
             "seam_blend_frames": self.seam_blend_frames if seam_blend_frames is None else int(seam_blend_frames),
             "ensemble_decay": self.ensemble_decay if ensemble_decay is None else float(ensemble_decay),

@@ -330,11 +330,16 @@ class Executor:
         *,
         root_assist: RootAssistConfig | float | None = None,
         tracker_options: dict[str, Any] | None = None,
+        initial_state: np.ndarray | None = None,
     ) -> ExecutionResult:
         """Execute one reference (T, 36) recorded at ``fps``.
 
         root_assist: overrides ``config.root_assist``; a float is the force cap
             as a fraction of body weight with default gains.
+        initial_state: continue from a previous run's physics state
+            (``result.extra["final_state"]``, MuJoCo's full physics state) instead of
+            starting from the reference's first frame; the reference is then not shifted
+            vertically. Closed-loop streaming uses this to keep one continuous simulation.
         """
         config = self.config
         if root_assist is not None:
@@ -357,7 +362,13 @@ class Executor:
             raise MotionFormatError(f"reference qpos: expected shape (T, 36), got {tuple(qpos_in.shape)}")
         scene, data, model = self.scene, self.data, self.scene.model
         reference = Reference(qpos_in, fps)  # validates: finite, unit-normalizable quaternions, >= 2 frames
-        ground_offset = self._ground_offset(reference.qpos[0], config)
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        if initial_state is not None:
+            initial_state = np.asarray(initial_state, dtype=np.float64)
+            expected = mujoco.mj_stateSize(model, spec)
+            if initial_state.shape != (expected,) or not np.isfinite(initial_state).all():
+                raise ConfigError(f"initial_state: expected {expected} finite values (mjSTATE_FULLPHYSICS)")
+        ground_offset = 0.0 if initial_state is not None else self._ground_offset(reference.qpos[0], config)
         reference.qpos[:, 2] += ground_offset  # a constant shift leaves the finite-difference velocities unchanged
 
         control_dt = 1.0 / config.control_hz
@@ -365,7 +376,10 @@ class Executor:
         reference.precompute(control_dt, reference.duration)
 
         mujoco.mj_resetData(model, data)
-        scene.write_state(data, reference.qpos[0], reference.qvel[0])
+        if initial_state is None:
+            scene.write_state(data, reference.qpos[0], reference.qvel[0])
+        else:
+            mujoco.mj_setState(model, data, initial_state, spec)
         mujoco.mj_forward(model, data)
         tracker_impl.reset(model, data, reference)
 
@@ -448,7 +462,9 @@ class Executor:
         frame_wrench = wrenches[control_index]
 
         screen_result = screen(executed, self.joint_limits, criteria)
-        extra: dict[str, Any] = {"torque_saturated_steps": saturated_steps}
+        final_state = np.zeros(mujoco.mj_stateSize(model, spec))
+        mujoco.mj_getState(model, data, final_state, spec)
+        extra: dict[str, Any] = {"torque_saturated_steps": saturated_steps, "final_state": final_state}
         tracker_summary = getattr(tracker_impl, "summary", None)
         if callable(tracker_summary):
             extra["tracker"] = tracker_summary()

@@ -112,7 +112,7 @@ class FilterConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    tracker: str = Field("pd", description="tracker name (built-in: pd; more from plugins)")
+    tracker: str = Field("wbc", description="tracker name (built-in: wbc, pd; more from plugins)")
     tracker_options: dict[str, Any] = Field(default_factory=dict)
     root_assist: float | None = Field(
         None, gt=0.0, le=1.0, description="aid, not physics: root wrench cap as a fraction of body weight"

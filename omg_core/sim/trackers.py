@@ -57,6 +57,7 @@ __all__ = [
 ]
 
 NUM_JOINTS = 29
+DEFAULT_TRACKER = "wbc"  # what omg track / data filter / eval and closed-loop streaming use unless told otherwise
 DEFAULT_ACTION_CLIP = 10.0  # paper, app/data_details: actions are clipped to ±10 before conversion
 
 
