@@ -3,6 +3,7 @@
     python benchmarks/sim.py speed [--workers 2] [--clips 6] [--seconds 8] [--json]
     python benchmarks/sim.py keep-rate [--caps 0,0.05,0.1,0.2,0.3,0.5] [--workers 2] [--json]
     python benchmarks/sim.py trackers [--variants pd,wbc,holosoma-ppo,...] [--out FILE.json] [--json]
+    python benchmarks/sim.py qp-solvers [--clips 4] [--seconds 5] [--json]
     python benchmarks/sim.py feasibility [--seconds 20] [--json]
 
 ``speed`` reports seconds of motion executed per wall-clock second (the
@@ -409,6 +410,78 @@ def _print_trackers(report: dict[str, Any]) -> None:
         )
 
 
+# --------------------------------------------------------------------------- QP solvers
+
+
+def run_qp_solvers(args: argparse.Namespace) -> dict[str, Any]:
+    """Record the wbc tracker's QPs on real clips, then solve each with every solver (speed, failures, accuracy)."""
+    from omg_core.sim.executor import Executor
+    from omg_core.sim.wbc import SOLVERS, WBCTracker, solve_qp
+    from omg_core.sim.wbc import tracker as wbc_tracker
+
+    clips = _clips(args.clips, args.seconds)
+    executor = Executor(_robot(args.robot))
+    problems: list[Any] = []
+    original = wbc_tracker.WholeBodyQP.build
+
+    def recording_build(self, *a, **k):  # type: ignore[no-untyped-def]
+        problem, layout = original(self, *a, **k)
+        problems.append(problem)
+        return problem, layout
+
+    wbc_tracker.WholeBodyQP.build = recording_build  # type: ignore[method-assign]
+    try:
+        for _, qpos, fps in clips:
+            executor.run(qpos, fps, WBCTracker())
+    finally:
+        wbc_tracker.WholeBodyQP.build = original  # type: ignore[method-assign]
+    reference = [solve_qp(problem, "daqp") for problem in problems]
+    results: dict[str, Any] = {}
+    for solver in SOLVERS:
+        times, failures, violation, objective_gap = [], 0, 0.0, []
+        for problem, ref in zip(problems, reference, strict=True):
+            solution = solve_qp(problem, solver)
+            times.append(solution.solve_time_s)
+            if not solution.ok:
+                failures += 1
+                continue
+            x = solution.x
+            violation = max(violation, float(np.max(problem.G @ x - problem.h, initial=0.0)),
+                            float(np.max(np.abs(problem.A @ x - problem.b), initial=0.0)))
+            if ref.ok:
+                def value(y: np.ndarray) -> float:
+                    return float(0.5 * y @ problem.P @ y + problem.q @ y)
+
+                objective_gap.append(abs(value(x) - value(ref.x)) / max(1.0, abs(value(ref.x))))
+        results[solver] = {
+            "problems": len(problems),
+            "failures": failures,
+            "solve_ms_median": 1000 * statistics.median(times),
+            "solve_ms_p95": 1000 * float(np.percentile(times, 95)),
+            "max_constraint_violation": violation,
+            "objective_rel_gap_vs_daqp_max": max(objective_gap) if objective_gap else None,
+        }
+    sizes = [problem.size for problem in problems]
+    return {
+        "benchmark": "wbc-qp-solvers",
+        "clips": [name for name, _, _ in clips],
+        "seconds_per_clip": args.seconds,
+        "variables_median": float(np.median(sizes)),
+        "inequalities_median": float(np.median([problem.G.shape[0] for problem in problems])),
+        "solvers": results,
+    }
+
+
+def _print_qp(report: dict[str, Any]) -> None:
+    print(f"{report['solvers']['daqp']['problems']} QPs from {report['clips']} "
+          f"(median {report['variables_median']:.0f} variables, {report['inequalities_median']:.0f} inequalities)")
+    for solver, row in report["solvers"].items():
+        gap = row["objective_rel_gap_vs_daqp_max"]
+        print(f"  {solver:<7} median {row['solve_ms_median']:.2f} ms  p95 {row['solve_ms_p95']:.2f} ms  "
+              f"failures {row['failures']}  max violation {row['max_constraint_violation']:.1e}  "
+              f"objective gap vs daqp {'-' if gap is None else f'{gap:.1e}'}")
+
+
 # --------------------------------------------------------------------------- feasibility
 
 
@@ -527,11 +600,14 @@ def main(argv: list[str] | None = None) -> int:
     trackers.add_argument("--clips", type=int, default=None, help="only this many clips (default: all 52)")
     trackers.add_argument("--seconds", type=float, default=None, help="only the first SECONDS of each clip")
     trackers.add_argument("--out", default=None, help="also write the full report (per clip) to this JSON file")
+    qp = sub.add_parser("qp-solvers", help="the wbc tracker's QPs solved by daqp, proxqp and osqp")
+    qp.add_argument("--clips", type=int, default=4)
+    qp.add_argument("--seconds", type=float, default=5.0, help="first SECONDS of each clip")
     feasible = sub.add_parser("feasibility", help="tracker-free feasibility of real clips vs impossible edits")
     feasible.add_argument("--clips", type=int, default=None, help="only this many clips (default: all 52)")
     feasible.add_argument("--seconds", type=float, default=20.0, help="only the first SECONDS of each clip")
     feasible.add_argument("--per-clip", action="store_true")
-    for command in (speed, keep, trackers, feasible):
+    for command in (speed, keep, trackers, qp, feasible):
         command.add_argument("--workers", type=int, default=2)
         command.add_argument("--robot", default=None, help="MJCF (default: the G1 shipped with omg)")
         command.add_argument("--json", action="store_true")
@@ -539,6 +615,7 @@ def main(argv: list[str] | None = None) -> int:
     runners = {"speed": (run_speed, _print_speed), "keep-rate": (run_keep_rate, _print_keep)}
     runners["feasibility"] = (run_feasibility, _print_feasibility)
     runners["trackers"] = (run_trackers, _print_trackers)
+    runners["qp-solvers"] = (run_qp_solvers, _print_qp)
     run, show = runners[args.command]
     report = run(args)
     if getattr(args, "out", None):

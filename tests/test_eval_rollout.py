@@ -199,3 +199,16 @@ def test_a_rollout_that_goes_non_finite_counts_as_neither_finite_nor_upright(wor
     assert load_motion(out / result.samples[0].file).num_frames == 30
     again = run_eval(config.model_copy(update={"simulate": False}), work["dataset"], motions_dir=out)
     assert again.metrics["finite_rate"] == 0.0 and again.metrics["jerk"] == pytest.approx(result.metrics["jerk"])
+
+
+def test_closed_loop_rollouts_are_executed_and_compared_with_executed_real_clips(work):
+    """--closed-loop: the tracker executes every plan (one continuous simulation), the stream replans from it."""
+    config = EvalConfig(task="rollout", num_samples=2, split="train", steps=1, rollout_seconds=2.0,
+                        execute_seconds=1.0, closed_loop=True, tracker="pd")
+    result = run_eval(config, work["dataset"], model=work["run"])
+    metrics, reference = result.metrics, result.reference
+    # The plain PD executor cannot hold even a real clip: both the rollouts and the real continuations fall,
+    # and the upright columns are computed on what physics did (the real clips stand upright kinematically).
+    assert metrics["fall_rate"] == 1.0 and reference["fall_rate"] == 1.0
+    assert reference["upright_rate"] == 0.0 and reference["min_pelvis_height_m"] < 0.45
+    assert result.config.closed_loop and result.timings["plans"] == 2 * 2

@@ -223,7 +223,7 @@ def test_closed_loop_replans_from_the_simulated_state(pipe):
     chunks = list(pipe.stream(conditions={"tag": "walk"}, seconds=1.0, steps=STEPS, closed_loop=True))
     assert len(chunks) == 2
     for chunk in chunks:
-        assert chunk.sim is not None and chunk.sim["frames"] == 16 and chunk.sim["tracker"] == "pd"
+        assert chunk.sim is not None and chunk.sim["frames"] == 16 and chunk.sim["tracker"] == "wbc"  # the default closed-loop tracker
         assert not np.allclose(chunk.executed_qpos, chunk.planned_qpos[:15], atol=1e-4)  # physics, not the plan
     np.testing.assert_allclose(chunks[1].anchor_qpos, chunks[0].executed_qpos[-1], atol=1e-6)
 

@@ -31,7 +31,7 @@ def test_track_json_on_a_motion_npz(capsys, short_motion, tmp_path):
     out = tmp_path / "executed.npz"
     report = _run_json(capsys, ["track", str(short_motion), "--json", "--feasibility", "--out", str(out)])
     assert report["frames"] == 61 and report["fps"] == 30.0
-    assert isinstance(report["kept"], bool) and report["tracker"] == "pd"
+    assert isinstance(report["kept"], bool) and report["tracker"] == "wbc"  # the default tracker
     metrics = report["metrics"]
     for key in (
         "mpjpe_mm",

@@ -307,3 +307,17 @@ def test_bad_inputs(executor, robot):
         ExecutorConfig(control_substeps=0)
     with pytest.raises(ValueError):
         ExecutorConfig(controlhz=50)
+
+
+def test_a_run_continues_from_another_runs_final_state(robot, clip):
+    """Two runs chained through ``initial_state`` are the one continuous run (what closed-loop streaming does)."""
+    qpos, fps = clip
+    executor = Executor(robot, ExecutorConfig(ground_offset="none"))
+    whole = executor.run(qpos, fps, "pd")
+    split = 15  # 0.5 s at 30 FPS: a control-step boundary at 50 Hz
+    first = executor.run(qpos[: split + 1], fps, "pd")
+    second = executor.run(qpos[split:], fps, "pd", initial_state=first.extra["final_state"])
+    np.testing.assert_allclose(first.qpos, whole.qpos[: split + 1], atol=1e-6)
+    np.testing.assert_allclose(second.qpos, whole.qpos[split:], atol=1e-5)
+    with pytest.raises(ConfigError, match="initial_state: expected"):
+        executor.run(qpos, fps, "pd", initial_state=np.zeros(3))

@@ -48,7 +48,8 @@ def test_filter_keeps_the_real_clips_and_rejects_the_dropped_one(
     dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "filtered"
-    args = ["data", "filter", str(dataset), "--out", str(out), "--root-assist", ASSIST, "--workers", "1", "--json"]
+    args = ["data", "filter", str(dataset), "--out", str(out), "--tracker", "pd", "--root-assist", ASSIST, "--workers", "1"]
+    args.append("--json")
     code, stdout, stderr = _run(capsys, args)
     assert code == 0, stderr
     result = json.loads(stdout)
@@ -97,15 +98,31 @@ def test_plain_pd_keeps_nothing_and_writes_nothing(
     dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "pd"
-    code, stdout, stderr = _run(capsys, ["data", "filter", str(dataset), "--out", str(out), "--workers", "1"])
+    args = ["data", "filter", str(dataset), "--out", str(out), "--tracker", "pd", "--workers", "1"]
+    code, stdout, stderr = _run(capsys, args)
     assert code == 2 and "no clip of 3 passed the filter" in stderr and "--root-assist" in stderr
     assert not out.exists() and not out.with_name("pd.partial").exists()
     for text in ("0 / 3 clips", "sim_fall", "Rejections by reason", "g1-moves/M_ShortMove14", "off"):
         assert text in stdout
 
 
+def test_default_wbc_tracker_keeps_real_clips_without_assist(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The default tracker (wbc) keeps the real clips with no root assist: the filter's keep rate means something."""
+    out = tmp_path / "wbc"
+    code, stdout, stderr = _run(capsys, ["data", "filter", str(dataset), "--out", str(out), "--workers", "1", "--json"])
+    assert code == 0, stderr
+    result = json.loads(stdout)
+    assert result["tracker"] == "wbc" and result["assist"]["cap_fraction_bw"] is None
+    assert set(KEPT) <= set(DatasetStore.open(out).clip_ids)
+    # The sunk edit keeps its joints; the controller stands it on the floor (a reference is re-anchored to the
+    # robot's feet), so only the feasibility score (--feasibility-threshold) tells it apart.
+    assert result["total"] == 3
+
+
 def test_feasibility_threshold_rejects_with_its_reason(dataset: Path, tmp_path: Path) -> None:
-    config = FilterConfig(root_assist=0.3, workers=1, max_clips=2, feasibility_threshold_pct=0.05)
+    config = FilterConfig(tracker="pd", root_assist=0.3, workers=1, max_clips=2, feasibility_threshold_pct=0.05)
     result = filter_dataset(dataset, tmp_path / "scored", config)
     assert result.out is None and not (tmp_path / "scored").exists()  # real clips score 0.2-14 %: none passes 0.05 %
     verdict = {v.clip: v for v in result.verdicts}
@@ -119,14 +136,14 @@ def test_feasibility_threshold_rejects_with_its_reason(dataset: Path, tmp_path: 
 
 @pytest.mark.slow  # spawning the workers (each imports torch, scipy and MuJoCo) takes ~10-25 s on a loaded 2-core host
 def test_process_pool_matches_in_process(dataset: Path, tmp_path: Path) -> None:
-    pooled = filter_dataset(dataset, tmp_path / "pool", FilterConfig(root_assist=0.3, workers=2, max_clips=2))
+    pooled = filter_dataset(dataset, tmp_path / "pool", FilterConfig(tracker="pd", root_assist=0.3, workers=2, max_clips=2))
     assert pooled.workers == 2
     assert {v.clip: v.kind for v in pooled.verdicts} == {KEPT[0]: None, DROPPED: "sim_fall", KEPT[1]: "not_simulated"}
     store = DatasetStore.open(tmp_path / "pool")
     assert store.clip_ids == [KEPT[0]]
     assert {r.kind for r in store.report().rejected} == {"sim_fall", "not_simulated"}
 
-    local = filter_dataset(dataset, tmp_path / "local", FilterConfig(root_assist=0.3, workers=1, max_clips=2))
+    local = filter_dataset(dataset, tmp_path / "local", FilterConfig(tracker="pd", root_assist=0.3, workers=1, max_clips=2))
     assert [v.kind for v in local.verdicts] == [v.kind for v in pooled.verdicts]
     pool_executed, local_executed = (
         ExecutedTrajectories.open(tmp_path / "pool"),

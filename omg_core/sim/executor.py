@@ -337,7 +337,7 @@ class Executor:
         root_assist: overrides ``config.root_assist``; a float is the force cap
             as a fraction of body weight with default gains.
         initial_state: continue from a previous run's physics state
-            (``result.extra["final_state"]``, MuJoCo's full physics state) instead of
+            (``result.extra["final_state"]``, MuJoCo's integration state) instead of
             starting from the reference's first frame; the reference is then not shifted
             vertically. Closed-loop streaming uses this to keep one continuous simulation.
         """
@@ -362,12 +362,12 @@ class Executor:
             raise MotionFormatError(f"reference qpos: expected shape (T, 36), got {tuple(qpos_in.shape)}")
         scene, data, model = self.scene, self.data, self.scene.model
         reference = Reference(qpos_in, fps)  # validates: finite, unit-normalizable quaternions, >= 2 frames
-        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
         if initial_state is not None:
             initial_state = np.asarray(initial_state, dtype=np.float64)
             expected = mujoco.mj_stateSize(model, spec)
             if initial_state.shape != (expected,) or not np.isfinite(initial_state).all():
-                raise ConfigError(f"initial_state: expected {expected} finite values (mjSTATE_FULLPHYSICS)")
+                raise ConfigError(f"initial_state: expected {expected} finite values (mjSTATE_INTEGRATION)")
         ground_offset = 0.0 if initial_state is not None else self._ground_offset(reference.qpos[0], config)
         reference.qpos[:, 2] += ground_offset  # a constant shift leaves the finite-difference velocities unchanged
 

@@ -74,6 +74,11 @@ class WBCConfig(BaseModel):
     liftoff_capture_margin_m: float | None = Field(
         0.03, description="lift a loaded foot only when the capture point is over the other sole (+margin); None: off"
     )
+    balance: Literal["com_pd", "dcm"] = Field(
+        "com_pd", description="horizontal CoM law: PD toward the target, or a capture-point controller (CoP on the feet)"
+    )
+    dcm_gain: float = Field(2.0, ge=0.0, description="capture-point feedback gain k (1/s)")
+    dcm_cop_margin_m: float = Field(0.01, ge=0.0, description="desired CoP this far inside the support polygon")
     com_support_margin_m: float | None = Field(
         0.02, description="keep the CoM target this far inside the robot's support polygon; None: no clamp"
     )
@@ -452,6 +457,8 @@ class WBCTracker:
             com_vel_target[:2] = 0.0
             com_acc_ff[:2] = 0.0
         com_acc_des = com_acc_ff + config.com_kp * (com_target - qp.com) + config.com_kd * (com_vel_target - qp.com_vel)
+        if config.balance == "dcm" and support:
+            com_acc_des[:2] = self._dcm_acceleration(qp, soles[support], com_target, com_vel_target, com_acc_ff)
         angmom_rate_des = config.angmom_kd * (plan.angmom[k] - qp.angmom)
         swing = {}
         if config.weight_swing > 0:
@@ -536,6 +543,36 @@ class WBCTracker:
         return stats
 
     # ------------------------------------------------------------------ helpers
+    def _dcm_acceleration(
+        self,
+        qp: WholeBodyQP,
+        support_soles: np.ndarray,
+        com_target: np.ndarray,
+        com_vel_target: np.ndarray,
+        com_acc_ff: np.ndarray,
+    ) -> np.ndarray:
+        """(2,) horizontal CoM acceleration of a capture-point (DCM) controller with its CoP kept on the feet.
+
+        ξ = c + ċ / ω; the desired centre of pressure ``p = ξ_ref − ξ̇_ref / ω + (1 + k / ω)(ξ − ξ_ref)``
+        is clamped into the support polygon, and ``c̈ = ω² (c − p)``: the linear-inverted-pendulum law,
+        so the CoM task never asks for a CoP the feet cannot give.
+        """
+        config = self.config
+        com, vel = qp.com, qp.com_vel
+        height = max(float(com[2] - support_soles[..., 2].mean()), 0.2)
+        omega = math.sqrt(-float(qp.robot.gravity[2]) / height)
+        xi = com[:2] + vel[:2] / omega
+        xi_ref = com_target[:2] + com_vel_target[:2] / omega
+        xi_ref_rate = com_vel_target[:2] + com_acc_ff[:2] / omega
+        polygon = convex_hull(support_soles.reshape(-1, 3))
+        # A reference capture point past the robot's feet (it stepped elsewhere) is not one to follow.
+        clamped = clamp_to_polygon(polygon, xi_ref, config.com_support_margin_m or 0.0)
+        if np.linalg.norm(clamped - xi_ref) > 1e-4:
+            xi_ref, xi_ref_rate = clamped, np.zeros(2)
+        cop = xi_ref - xi_ref_rate / omega + (1.0 + config.dcm_gain / omega) * (xi - xi_ref)
+        cop = clamp_to_polygon(polygon, cop, config.dcm_cop_margin_m)
+        return omega * omega * (com[:2] - cop)
+
     def _capturable(self, qp: WholeBodyQP, sole: np.ndarray) -> bool:
         """Whether the instantaneous capture point is over the sole ``sole`` (4, 3), within the margin."""
         com, vel = qp.com, qp.com_vel
