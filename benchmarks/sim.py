@@ -282,6 +282,7 @@ TRACKER_VARIANTS: dict[str, tuple[str, dict[str, Any], float | None]] = {
     "pd": ("pd", {}, None),
     "pd+assist0.3": ("pd", {}, 0.3),
     "wbc": ("wbc", {}, None),
+    "wbc-impedance-qp": ("wbc", {"command": "impedance"}, None),
     "wbc-torques": ("wbc", {"command": "torques"}, None),
     "holosoma-ppo": ("holosoma", {"policy": "ppo"}, None),
     "holosoma-fastsac": ("holosoma", {"policy": "fastsac"}, None),
@@ -393,6 +394,49 @@ def run_trackers(args: argparse.Namespace) -> dict[str, Any]:
         "wall_s": wall,
         "per_variant": per_variant,
         "per_clip": sorted(rows, key=lambda row: (row["variant"], row["clip"])),
+    }
+
+
+def tracker_results(report: dict[str, Any], command: str, machine: dict[str, Any], date: str) -> dict[str, Any]:
+    """The ``trackers`` report as a ``benchmarks/results`` table (see ``benchmarks/plot_results.py``)."""
+
+    def rounded(value: float | None, digits: int) -> float | None:
+        return None if value is None else round(float(value), digits)
+
+    columns = [
+        "tracker",
+        "clips_kept",
+        "median_first_fall_s",
+        "median_mpjpe_mm_kept",
+        "median_root_drift_m_kept",
+        "joint_limit_pct",
+        "torque_saturation_pct",
+        "x_realtime_per_core",
+    ]
+    rows = []
+    for variant, row in report["per_variant"].items():
+        rows.append([
+            variant,
+            row["kept"],
+            rounded(row["fall_time_s_median"], 1),
+            rounded(row["mpjpe_mm_median_kept"], 0),
+            rounded(row["root_drift_final_m_median_kept"], 2),
+            rounded(100 * row["joint_limit_share"], 1),
+            rounded(100 * row["torque_saturation_share"], 1),
+            rounded(row["realtime_factor_per_core"], 1),
+        ])
+    clips = max(row["clips"] for row in report["per_variant"].values())
+    return {
+        "benchmark": "sim-trackers",
+        "title": f"Real g1-moves clips kept under the paper's fall rule, full length, per tracker (of {clips})",
+        "command": command,
+        "date": date,
+        "machine": machine,
+        "source": "docs/physics.md#measured-trackers-on-the-52-real-clips",
+        "columns": columns,
+        "rows": rows,
+        "plot": {"kind": "barh", "label": "tracker", "values": ["clips_kept"], "unit": "clips kept",
+                 "reference_line": {"value": 40, "label": "goal: 40 of 52"}},
     }
 
 

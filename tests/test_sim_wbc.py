@@ -102,7 +102,12 @@ def test_friction_cone_binds_when_asked_for_more_than_friction_gives(com_first):
     assert ratio.max() == pytest.approx(1.0, abs=1e-4)  # some contact sits on its friction limit
 
 
-def test_torque_limits_bind_under_an_impossible_joint_acceleration(standing):
+def test_torque_limits_bind_under_an_impossible_joint_acceleration(executor, robot):
+    scene = executor.scene
+    data = mujoco.MjData(scene.model)
+    scene.write_state(data, np.asarray(robot.stand_qpos))
+    standing = WholeBodyQP(scene.model, WBCConfig(joint_limit_horizon_s=None))  # the torque bound alone
+    standing.update(data)
     qacc_des = np.zeros(standing.nv)
     qacc_des[standing.actuated[3]] = 5e4  # left knee (a swing leg): far beyond what 139 N·m can do
     problem, layout = standing.build([1], qacc_des, np.zeros(3), np.zeros(3), {})
@@ -218,3 +223,37 @@ def test_impedance_action_reaches_the_actuators(executor, robot):
     np.testing.assert_allclose(scene.model.actuator_forcerange[:, 1], scene.effort_limits)
     with pytest.raises(ValueError, match="only applies to kind 'impedance'"):
         Action("targets", q_des, kp=np.ones(29))
+
+
+def test_joint_range_bounds_hold_on_the_solution(executor, robot):
+    """A joint at its range, moving out and asked to keep going, is braked: q + q̇T + ½q̈T² stays inside."""
+    scene = executor.scene
+    data = mujoco.MjData(scene.model)
+    qpos = np.asarray(robot.stand_qpos).copy()
+    knee = 3  # left knee
+    upper = scene.model.jnt_range[scene.model.actuator_trnid[knee, 0], 1]
+    qpos[7 + knee] = upper - 0.01
+    qvel = np.zeros(35)
+    qvel[6 + knee] = 0.5  # rad/s outward
+    scene.write_state(data, qpos, qvel)
+    qp = WholeBodyQP(scene.model, WBCConfig())
+    qp.update(data)
+    qacc_des = np.zeros(qp.nv)
+    qacc_des[qp.actuated[knee]] = 500.0
+    problem, layout = qp.build([1], qacc_des, np.zeros(3), np.zeros(3), {})
+    solution = solve_qp(problem)
+    assert solution.ok
+    qacc, _, _ = qp.split(solution.x, layout)
+    horizon = qp.config.joint_limit_horizon_s
+    predicted = qpos[7 + knee] + qvel[6 + knee] * horizon + 0.5 * qacc[qp.actuated[knee]] * horizon**2
+    assert predicted <= upper + 1e-6
+    unbounded = WholeBodyQP(scene.model, WBCConfig(joint_limit_horizon_s=None))
+    unbounded.update(data)
+    problem, layout = unbounded.build([1], qacc_des, np.zeros(3), np.zeros(3), {})
+    free = unbounded.split(solve_qp(problem).x, layout)[0]
+    assert free[qp.actuated[knee]] > qacc[qp.actuated[knee]] + 10.0  # the bound is what held it
+
+
+def test_capture_point_balance_option_runs(executor, robot):
+    qpos = np.repeat(np.asarray(robot.stand_qpos)[None], 61, axis=0)
+    assert executor.run(qpos, 30.0, WBCTracker(balance="dcm")).kept

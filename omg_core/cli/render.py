@@ -37,6 +37,9 @@ def render(
             "--root-assist", min=0.0, max=1.0, help="Root assist for the execution (fraction of body weight)."
         ),
     ] = None,
+    tracker: Annotated[
+        str, typer.Option("--tracker", help="Tracker of --side-by-side / --overlay (built-in: wbc, pd; plugins).")
+    ] = "wbc",
     frame: Annotated[
         int | None, typer.Option("--frame", min=0, help="For .png: the frame to draw (default: the middle one).")
     ] = None,
@@ -50,7 +53,7 @@ def render(
 
     Plain rendering draws the motion kinematically.
 
-    With --side-by-side or --overlay the motion is first executed with the PD tracker (as `omg track` does).
+    With --side-by-side or --overlay the motion is first executed with --tracker (default wbc, as `omg track`).
     """
     from omg_core.errors import ConfigError
     from omg_core.motion.g1 import G1
@@ -69,7 +72,7 @@ def render(
     if side_by_side or overlay:
         from omg_core.sim.executor import execute
 
-        result = execute(qpos, loaded.fps, g1, root_assist=root_assist or None)
+        result = execute(qpos, loaded.fps, g1, tracker=tracker, root_assist=root_assist or None)
         render_motion(
             out,
             result.qpos,

@@ -27,7 +27,7 @@ class RobotIndex:
     """Index maps and physical constants of the robot in a scene.
 
     joint_qpos / joint_dof: (29,) addresses in ``qpos`` / ``qvel`` (qpos36 joint order).
-    effort: (29,) torque limits (N·m) of the scene's actuators.
+    effort: (29,) torque limits (N·m) of the scene's actuators; joint_range: (29, 2) rad.
     foot_bodies: (2,) MuJoCo body ids of the left / right foot; sole_corners: (2, 4, 3) in those bodies' frames.
     friction: (2,) sliding friction coefficient of each sole against the floor (MuJoCo takes the larger of the two geoms').
     gravity: (3,) world gravity (m/s²).
@@ -40,6 +40,7 @@ class RobotIndex:
     joint_qpos: np.ndarray
     joint_dof: np.ndarray
     effort: np.ndarray
+    joint_range: np.ndarray
     foot_bodies: np.ndarray
     sole_corners: np.ndarray
     friction: np.ndarray
@@ -87,6 +88,7 @@ class RobotIndex:
             joint_qpos=model.jnt_qposadr[joints].astype(np.int64),
             joint_dof=model.jnt_dofadr[joints].astype(np.int64),
             effort=effort.astype(np.float64),
+            joint_range=model.jnt_range[joints].astype(np.float64),
             foot_bodies=np.asarray(bodies, dtype=np.int64),
             sole_corners=np.stack(corners),
             friction=np.asarray(friction),

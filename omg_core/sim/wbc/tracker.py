@@ -23,11 +23,12 @@ robot that slipped 5 cm does not lunge back to where the reference stands,
 and a reference that floats is not followed into the air.
 
 **Command.** The QP's torques go out as the G1's low-level motor command
-(:meth:`omg_core.sim.trackers.Action.impedance`): feed-forward torque plus a
-joint PD around the QP's accelerations integrated over the control step, so
-that the 500 Hz physics between two QP updates still has joint feedback
-(``command="torques"`` holds the plain torques instead; ``docs/physics.md``
-has both measured).
+(:meth:`omg_core.sim.trackers.Action.impedance`): feed-forward torque plus
+the robot's joint PD toward the reference, so that the 500 Hz physics
+between two QP updates still has joint feedback (``command="impedance"``
+puts the PD around the QP's own accelerations integrated over the step
+instead, ``command="torques"`` holds the plain torques; ``docs/physics.md``
+has the three measured).
 """
 
 from __future__ import annotations
@@ -64,8 +65,10 @@ class WBCConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     solver: Literal["daqp", "proxqp", "osqp"] = Field("daqp", description="QP solver (through qpsolvers)")
-    command: Literal["impedance", "torques"] = Field(
-        "impedance", description="impedance: τ_ff + joint PD around the QP's motion; torques: τ held for the step"
+    command: Literal["impedance", "impedance_reference", "torques"] = Field(
+        "impedance_reference",
+        description="impedance_reference: τ_ff + the robot's joint PD toward the reference; impedance: τ_ff + joint "
+        "PD around the QP's motion; torques: τ held for the step (docs/physics.md has all three measured)",
     )
     contacts: ContactScheduleConfig = Field(default_factory=ContactScheduleConfig)
     robot_contact_height_m: float = Field(
@@ -87,6 +90,12 @@ class WBCConfig(BaseModel):
         gt=0.0,
         description="a sole corner of a contact foot pushes only when it is this close to the floor (a tilted "
         "stance foot is pressed flat by the floor, so a generous bound measured better than a tight one)",
+    )
+    joint_limit_horizon_s: float | None = Field(
+        0.1, gt=0.0, description="keep joints in range over this horizon (acceleration bounds); None: no bounds"
+    )
+    joint_limit_acc_cap: float = Field(
+        100.0, gt=0.0, description="the joint-range bounds never demand more braking than this (rad/s²)"
     )
     friction_scale: float = Field(1.0, gt=0.0, le=1.0, description="multiplies the model's μ (1: as modelled)")
     torque_margin: float = Field(0.95, gt=0.0, le=1.0, description="QP torque limit = margin × effort limit")
@@ -307,6 +316,25 @@ class WholeBodyQP:
         # Inequalities: torque limits, then per contact point 4 friction-pyramid faces and f_z >= 0.
         G_rows = [torque_rows, -torque_rows]
         h_rows = [self.tau_max - h_a, self.tau_max + h_a]
+        if config.joint_limit_horizon_s is not None:
+            # Joint ranges: q + q̇ T + ½ q̈ T² stays inside [lower, upper] over the horizon T (MuJoCo's limits are
+            # soft: reached, they push with forces the QP does not know about). A joint already past its limit
+            # may not accelerate further out; bounds never ask for more than the reference-free maximum.
+            horizon = config.joint_limit_horizon_s
+            q = self.data.qpos[robot.joint_qpos]
+            qd = self.data.qvel[robot.joint_dof]
+            lower, upper = robot.joint_range[:, 0], robot.joint_range[:, 1]
+            upper_acc = 2.0 * (upper - q - qd * horizon) / horizon**2
+            lower_acc = 2.0 * (lower - q - qd * horizon) / horizon**2
+            cap = config.joint_limit_acc_cap  # braking demanded of a joint heading out is bounded (feasibility)
+            upper_acc = np.maximum(upper_acc, -cap)
+            lower_acc = np.minimum(lower_acc, cap)
+            crossed = upper_acc < lower_acc  # moving too fast to stop inside: brake, as hard as allowed
+            upper_acc[crossed] = lower_acc[crossed] = 0.5 * (upper_acc[crossed] + lower_acc[crossed])
+            select = np.zeros((NUM_JOINTS, size))
+            select[np.arange(NUM_JOINTS), self.actuated] = 1.0
+            G_rows += [select, -select]
+            h_rows += [upper_acc, -lower_acc]
         if n_c:
             friction = np.zeros((5 * n_c, size))
             for i, foot in enumerate(point_foot):
@@ -529,6 +557,10 @@ class WBCTracker:
         if config.command == "torques":
             return Action.torques(tau)
         dt = self._dt
+        if config.command == "impedance_reference":
+            # PD toward the reference itself (half a step ahead), the QP's torques as feed-forward.
+            k_next = plan.index(time + dt / 2)
+            return Action.impedance(plan.qpos[k_next, 7:], plan.qvel[k_next, 6:], tau)
         # PD around the QP's motion over the step, evaluated at its midpoint.
         q_mid = joints_q + joints_v * (dt / 2) + joint_acc * (dt * dt / 8)
         v_mid = joints_v + joint_acc * (dt / 2)
@@ -636,6 +668,9 @@ class WBCTracker:
             clamped = clamp_to_polygon(polygon, mapped[:2], margin)
             self._com_clamped = bool(np.linalg.norm(clamped - mapped[:2]) > 1e-4)
             targets["com"] = np.append(clamped - points["com"][:2], targets["com"][2])
+            if "pelvis" in targets:
+                # The pelvis goes where the CoM goes (else its task pulls the CoM back off the feet).
+                targets["pelvis"] = targets["pelvis"] + np.append(clamped - mapped[:2], 0.0)
         for name, target in targets.items():
             step = alpha * (target - self._offsets[name])
             self._offsets[name] += step
