@@ -117,8 +117,8 @@ def package_model_path(policy: str) -> Path:
     spec = importlib.util.find_spec(PACKAGE)
     if spec is None or not spec.submodule_search_locations:
         raise ConfigError(
-            f'the holosoma tracker needs the PyPI package holosoma-inference: pip install "omg[holosoma]" '
-            f"(or give policy=PATH to a WBT .onnx file)"
+            'the holosoma tracker needs the PyPI package holosoma-inference: pip install "omg[holosoma]" '
+            "(or give policy=PATH to a WBT .onnx file)"
         )
     path = Path(next(iter(spec.submodule_search_locations))) / WBT_POLICIES[policy]
     if not path.is_file():

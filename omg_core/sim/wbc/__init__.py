@@ -8,10 +8,12 @@ See :mod:`omg_core.sim.wbc.tracker` and ``docs/physics.md``.
 
 from __future__ import annotations
 
+from omg_core.sim.wbc.config import WBCConfig
 from omg_core.sim.wbc.plan import ContactScheduleConfig, ReferencePlan, build_plan, contact_schedule
+from omg_core.sim.wbc.problem import WholeBodyQP
 from omg_core.sim.wbc.qp import SOLVERS, QPProblem, QPSolution, TaskSet, solve_qp
 from omg_core.sim.wbc.robot import RobotIndex
-from omg_core.sim.wbc.tracker import WBCConfig, WBCTracker, WholeBodyQP
+from omg_core.sim.wbc.tracker import WBCTracker
 
 __all__ = [
     "SOLVERS",
