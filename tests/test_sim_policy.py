@@ -182,3 +182,9 @@ def test_shipped_ppo_policy_keeps_a_real_clip_that_pd_drops(g1_moves_dir):
     assert tracker.effort_limits is not None and tracker.effort_limits[1] == 139.0  # hip roll, as trained
     assert executor.run(qpos, motion.fps, tracker).kept
     assert not executor.run(qpos, motion.fps, "pd").kept
+
+
+def test_without_the_package_the_error_names_the_extra(monkeypatch):
+    monkeypatch.setattr(holosoma.importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(ConfigError, match=r'pip install "omg\[holosoma\]"'):
+        holosoma.package_model_path("ppo")

@@ -46,6 +46,7 @@ from omg_core.sim.wbc.config import WBCConfig
 from omg_core.sim.wbc.plan import ReferencePlan, build_plan
 from omg_core.sim.wbc.problem import WholeBodyQP, rotation_error
 from omg_core.sim.wbc.qp import SOLVERS
+from omg_core.sim.wbc.robot import NUM_JOINTS
 from omg_core.sim.wbc.support import clamp_to_polygon, convex_hull, polygon_margin
 
 if TYPE_CHECKING:
@@ -221,6 +222,8 @@ class WBCTracker:
         dt = self._dt
         if config.command == "impedance_reference":
             # PD toward the reference itself (half a step ahead), the QP's torques as feed-forward.
+            if self.joint_targets is not None:  # a wrapping tracker's targets are the reference here
+                return Action.impedance(self.joint_targets, np.zeros(NUM_JOINTS), tau)
             k_next = plan.index(time + dt / 2)
             return Action.impedance(plan.qpos[k_next, 7:], plan.qvel[k_next, 6:], tau)
         # PD around the QP's motion over the step, evaluated at its midpoint.
