@@ -282,7 +282,7 @@ TRACKER_VARIANTS: dict[str, tuple[str, dict[str, Any], float | None]] = {
     "pd": ("pd", {}, None),
     "pd+assist0.3": ("pd", {}, 0.3),
     "wbc": ("wbc", {}, None),
-    "wbc-impedance-qp": ("wbc", {"command": "impedance"}, None),
+    "wbc-impedance-ref": ("wbc", {"command": "impedance_reference"}, None),
     "wbc-torques": ("wbc", {"command": "torques"}, None),
     "holosoma-ppo": ("holosoma", {"policy": "ppo"}, None),
     "holosoma-fastsac": ("holosoma", {"policy": "fastsac"}, None),

@@ -18,9 +18,9 @@ class WBCConfig(BaseModel):
 
     solver: Literal["daqp", "proxqp", "osqp"] = Field("daqp", description="QP solver (through qpsolvers)")
     command: Literal["impedance", "impedance_reference", "torques"] = Field(
-        "impedance_reference",
-        description="impedance_reference: τ_ff + the robot's joint PD toward the reference; impedance: τ_ff + joint "
-        "PD around the QP's motion; torques: τ held for the step (docs/physics.md has all three measured)",
+        "impedance",
+        description="impedance: τ_ff + the robot's joint PD around the QP's motion; impedance_reference: τ_ff + joint "
+        "PD toward the reference; torques: τ held for the step (docs/physics.md has all three measured)",
     )
     contacts: ContactScheduleConfig = Field(default_factory=ContactScheduleConfig)
     robot_contact_height_m: float = Field(

@@ -24,11 +24,11 @@ and a reference that floats is not followed into the air.
 
 **Command.** The QP's torques go out as the G1's low-level motor command
 (:meth:`omg_core.sim.trackers.Action.impedance`): feed-forward torque plus
-the robot's joint PD toward the reference, so that the 500 Hz physics
-between two QP updates still has joint feedback (``command="impedance"``
-puts the PD around the QP's own accelerations integrated over the step
-instead, ``command="torques"`` holds the plain torques; ``docs/physics.md``
-has the three measured).
+the robot's joint PD around the QP's accelerations integrated to the middle
+of the control step, so that the 500 Hz physics between two QP updates
+still has joint feedback (``command="impedance_reference"`` puts the PD
+toward the reference instead, ``command="torques"`` holds the plain
+torques; ``docs/physics.md`` has the three measured).
 """
 
 from __future__ import annotations
