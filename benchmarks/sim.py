@@ -288,6 +288,12 @@ TRACKER_VARIANTS: dict[str, tuple[str, dict[str, Any], float | None]] = {
     "holosoma-fastsac": ("holosoma", {"policy": "fastsac"}, None),
     "holosoma-ppo+heading": ("holosoma", {"policy": "ppo", "heading_correction_gain": 0.5}, None),
     "holosoma-ppo+wbc": ("holosoma", {"policy": "ppo", "balance": "wbc"}, None),
+    "holosoma-ppo+heading1": ("holosoma", {"policy": "ppo", "heading_correction_gain": 1.0}, None),
+    "holosoma-ppo+heading+robot-limits": (
+        "holosoma",
+        {"policy": "ppo", "heading_correction_gain": 0.5, "effort_limits": "robot"},
+        None,
+    ),
 }
 DEFAULT_VARIANTS = "pd,pd+assist0.3,wbc,holosoma-ppo,holosoma-fastsac,holosoma-ppo+heading,holosoma-ppo+wbc"
 

@@ -96,86 +96,23 @@ class WBCTracker:
         qp, plan, config = self._qp, self._plan, self.config
         if qp is None or plan is None:
             raise ConfigError("WBCTracker.act called before reset")
-        robot = qp.robot
         k = plan.index(time)
         qp.update(data)
         soles = qp.sole_points()
-        grounded = soles[:, :, 2] < config.robot_contact_height_m  # (2, 4) robot sole corners on the floor
-        planned = plan.contact[k] if plan.contact[k].any() else np.ones(2, dtype=bool)  # reference flight: stay put
-        feet = [foot for foot in (0, 1) if planned[foot] and grounded[foot].any()]
-        support = list(feet)  # the feet the robot should balance on
-        if config.liftoff_capture_margin_m is not None and len(feet) == 1:
-            # Lift a loaded foot only once the robot can balance on the other one: its capture point
-            # (the CoM plus velocity / ω) over that sole. Until then it stays a contact (the robot steps
-            # late) while the CoM target moves over the stance foot.
-            other = 1 - feet[0]
-            if grounded[other].any() and not self._capturable(qp, soles[feet[0]]):
-                feet = sorted([*feet, other])
-                self._stats["delayed_liftoff_steps"] = self._stats.get("delayed_liftoff_steps", 0) + 1
-        ref_pelvis, ref_com = plan.qpos[k, :3], plan.com[k]
-        stance_shift = self._anchor(feet, support, soles, plan.soles[k], {"pelvis": ref_pelvis, "com": ref_com})
-
-        q, v = qp.data.qpos, qp.data.qvel
-        ref_q, ref_v, ref_a = plan.qpos[k], plan.qvel[k], plan.qacc[k]
-        qacc_des = np.zeros(qp.nv)
-        joints_q, joints_v = q[robot.joint_qpos], v[robot.joint_dof]
-        if self.joint_targets is None:
-            qacc_des[robot.joint_dof] = (
-                ref_a[6:] + config.joint_kp * (ref_q[7:] - joints_q) + config.joint_kd * (ref_v[6:] - joints_v)
-            )
-        else:  # another tracker's joint targets (e.g. a learned policy's) as the posture task
-            qacc_des[robot.joint_dof] = config.joint_kp * (self.joint_targets - joints_q) - config.joint_kd * joints_v
-        # Pelvis and CoM: the reference's, placed on the robot's support (see _anchor).
-        root_q = q[robot.root_qpos : robot.root_qpos + 7]
-        root_v = v[robot.root_dof : robot.root_dof + 6]
-        target_pos = ref_pelvis + self._offsets["pelvis"]
-        lin = robot.root_dof
-        qacc_des[lin : lin + 3] = (
-            ref_a[:3]
-            + config.pelvis_pos_kp * (target_pos - root_q[:3])
-            + config.pelvis_pos_kd * (ref_v[:3] + self._offset_rates["pelvis"] - root_v[:3])
+        feet, support = self._contacts(qp, plan, k, soles)
+        stance_shift = self._anchor(
+            feet, support, soles, plan.soles[k], {"pelvis": plan.qpos[k, :3], "com": plan.com[k]}
         )
-        error = np.empty(3)
-        mujoco.mju_subQuat(error, ref_q[3:7], root_q[3:7])  # pelvis-frame rotation vector
-        qacc_des[lin + 3 : lin + 6] = (
-            ref_a[3:6] + config.pelvis_rot_kp * error + config.pelvis_rot_kd * (ref_v[3:6] - root_v[3:6])
-        )
-        com_target = ref_com + self._offsets["com"]
-        com_vel_target = plan.com_vel[k] + self._offset_rates["com"]
-        com_acc_ff = plan.com_acc[k].copy()
-        if self._com_clamped:
-            # The reference's CoM is past the robot's support: hold the target on its edge.
-            com_vel_target[:2] = 0.0
-            com_acc_ff[:2] = 0.0
-        com_acc_des = com_acc_ff + config.com_kp * (com_target - qp.com) + config.com_kd * (com_vel_target - qp.com_vel)
-        if config.balance == "dcm" and support:
-            com_acc_des[:2] = self._dcm_acceleration(qp, soles[support], com_target, com_vel_target, com_acc_ff)
+        qacc_des = self._posture_targets(qp, plan, k)
+        com_acc_des = self._com_target(qp, plan, k, soles, support)
         angmom_rate_des = config.angmom_kd * (plan.angmom[k] - qp.angmom)
-        swing = {}
-        if config.weight_swing > 0:
-            for foot in (0, 1):
-                if foot in feet:
-                    continue
-                jac, _ = qp.foot_jacobian(foot)
-                velocity = jac @ v
-                body = robot.foot_bodies[foot]
-                position = qp.data.xpos[body]
-                target = plan.foot_pos[k, foot] + stance_shift
-                acc = np.empty(6)
-                acc[:3] = (
-                    plan.foot_acc[k, foot]
-                    + config.swing_kp * (target - position)
-                    + config.swing_kd * (plan.foot_vel[k, foot] - velocity[:3])
-                )
-                target_rot = plan.foot_rot[k, foot]
-                rot_err = rotation_error(target_rot, qp.data.xmat[body].reshape(3, 3))
-                acc[3:] = config.swing_kp * rot_err - config.swing_kd * velocity[3:]
-                swing[foot] = acc
-        begin = _time.perf_counter()
+        swing = self._swing_targets(qp, plan, k, feet, stance_shift)
         corners = soles[:, :, 2] < config.corner_contact_height_m  # (2, 4) corners that can push
         for foot in feet:
             if not corners[foot].any():
                 corners[foot, np.argmin(soles[foot, :, 2])] = True
+
+        begin = _time.perf_counter()
         problem, layout = qp.build(feet, qacc_des, com_acc_des, angmom_rate_des, swing, corners=corners)
         solution = qp.solve(problem)
         if not solution.ok and feet:
@@ -191,9 +128,8 @@ class WBCTracker:
         if not solution.ok:
             self._stats["qp_failures"] += 1
             # Fall back to the robot's own joint PD on the reference (what the pd tracker does).
-            return Action.impedance(ref_q[7:], ref_v[6:])
+            return Action.impedance(plan.qpos[k, 7:], plan.qvel[k, 6:])
         qacc, forces, tau = qp.split(solution.x, layout)
-        joint_acc = qacc[robot.joint_dof]
         if self.trace is not None:
             self.trace.append(
                 {
@@ -203,23 +139,114 @@ class WBCTracker:
                     "sole_height": soles[:, :, 2].min(axis=1).tolist(),
                     "forces": forces.copy(),
                     "tau": tau.copy(),
-                    "com_err": (com_target - qp.com).tolist(),
-                    "pelvis_err": (target_pos - root_q[:3]).tolist(),
-                    "rot_err": error.tolist(),
-                    "anchor": self._offsets["com"].tolist(),
                     "qacc": qacc.copy(),
-                    "qvel": v.copy(),
-                    "com_target": com_target.copy(),
-                    "com_acc_des": com_acc_des.copy(),
-                    "com_acc_qp": forces.sum(axis=0) / robot.mass + robot.gravity,
-                    "rot_des": qacc_des[lin + 3 : lin + 6].copy(),
-                    "corners": corners.copy(),
+                    "qvel": qp.data.qvel.copy(),
                     "com": qp.com.copy(),
+                    "com_target": plan.com[k] + self._offsets["com"],
+                    "com_acc_des": com_acc_des.copy(),
+                    "com_acc_qp": forces.sum(axis=0) / qp.robot.mass + qp.robot.gravity,
                 }
             )
+        return self._command(qp, plan, time, qacc, tau)
+
+    # ------------------------------------------------------------------ the steps of act()
+    def _contacts(
+        self, qp: WholeBodyQP, plan: ReferencePlan, k: int, soles: np.ndarray
+    ) -> tuple[list[int], list[int]]:
+        """(feet held by the QP, feet the robot balances on): the reference's contacts the robot can make."""
+        config = self.config
+        grounded = soles[:, :, 2] < config.robot_contact_height_m  # (2, 4) robot sole corners on the floor
+        planned = plan.contact[k] if plan.contact[k].any() else np.ones(2, dtype=bool)  # reference flight: stay put
+        feet = [foot for foot in (0, 1) if planned[foot] and grounded[foot].any()]
+        support = list(feet)
+        if config.liftoff_capture_margin_m is not None and len(feet) == 1:
+            # Lift a loaded foot only once the robot can balance on the other one: its capture point
+            # (the CoM plus velocity / ω) over that sole. Until then it stays a contact (the robot steps
+            # late) while the CoM target moves over the stance foot.
+            other = 1 - feet[0]
+            if grounded[other].any() and not self._capturable(qp, soles[feet[0]]):
+                feet = sorted([*feet, other])
+                self._stats["delayed_liftoff_steps"] = self._stats.get("delayed_liftoff_steps", 0) + 1
+        return feet, support
+
+    def _posture_targets(self, qp: WholeBodyQP, plan: ReferencePlan, k: int) -> np.ndarray:
+        """(nv,) desired q̈: joints (reference or a wrapping tracker's targets) and the re-anchored pelvis."""
+        config, robot = self.config, qp.robot
+        q, v = qp.data.qpos, qp.data.qvel
+        ref_q, ref_v, ref_a = plan.qpos[k], plan.qvel[k], plan.qacc[k]
+        qacc_des = np.zeros(qp.nv)
+        joints_q, joints_v = q[robot.joint_qpos], v[robot.joint_dof]
+        if self.joint_targets is None:
+            qacc_des[robot.joint_dof] = (
+                ref_a[6:] + config.joint_kp * (ref_q[7:] - joints_q) + config.joint_kd * (ref_v[6:] - joints_v)
+            )
+        else:  # another tracker's joint targets (e.g. a learned policy's) as the posture task
+            qacc_des[robot.joint_dof] = config.joint_kp * (self.joint_targets - joints_q) - config.joint_kd * joints_v
+        # Pelvis: the reference's, placed on the robot's support (see _anchor).
+        root_q = q[robot.root_qpos : robot.root_qpos + 7]
+        root_v = v[robot.root_dof : robot.root_dof + 6]
+        target_pos = ref_q[:3] + self._offsets["pelvis"]
+        lin = robot.root_dof
+        qacc_des[lin : lin + 3] = (
+            ref_a[:3]
+            + config.pelvis_pos_kp * (target_pos - root_q[:3])
+            + config.pelvis_pos_kd * (ref_v[:3] + self._offset_rates["pelvis"] - root_v[:3])
+        )
+        error = np.empty(3)
+        mujoco.mju_subQuat(error, ref_q[3:7], root_q[3:7])  # pelvis-frame rotation vector
+        qacc_des[lin + 3 : lin + 6] = (
+            ref_a[3:6] + config.pelvis_rot_kp * error + config.pelvis_rot_kd * (ref_v[3:6] - root_v[3:6])
+        )
+        return qacc_des
+
+    def _com_target(
+        self, qp: WholeBodyQP, plan: ReferencePlan, k: int, soles: np.ndarray, support: list[int]
+    ) -> np.ndarray:
+        """(3,) desired CoM acceleration toward the re-anchored (and support-clamped) reference CoM."""
+        config = self.config
+        com_target = plan.com[k] + self._offsets["com"]
+        com_vel_target = plan.com_vel[k] + self._offset_rates["com"]
+        com_acc_ff = plan.com_acc[k].copy()
+        if self._com_clamped:
+            # The reference's CoM is past the robot's support: hold the target on its edge.
+            com_vel_target[:2] = 0.0
+            com_acc_ff[:2] = 0.0
+        com_acc_des = com_acc_ff + config.com_kp * (com_target - qp.com) + config.com_kd * (com_vel_target - qp.com_vel)
+        if config.balance == "dcm" and support:
+            com_acc_des[:2] = self._dcm_acceleration(qp, soles[support], com_target, com_vel_target, com_acc_ff)
+        return com_acc_des
+
+    def _swing_targets(
+        self, qp: WholeBodyQP, plan: ReferencePlan, k: int, feet: list[int], stance_shift: np.ndarray
+    ) -> dict[int, np.ndarray]:
+        """Desired 6D accelerations of the feet not in contact, toward the reference's feet (re-anchored)."""
+        config, robot = self.config, qp.robot
+        swing: dict[int, np.ndarray] = {}
+        if config.weight_swing <= 0:
+            return swing
+        for foot in (0, 1):
+            if foot in feet:
+                continue
+            jac, _ = qp.foot_jacobian(foot)
+            velocity = jac @ qp.data.qvel
+            body = robot.foot_bodies[foot]
+            target = plan.foot_pos[k, foot] + stance_shift
+            acc = np.empty(6)
+            acc[:3] = (
+                plan.foot_acc[k, foot]
+                + config.swing_kp * (target - qp.data.xpos[body])
+                + config.swing_kd * (plan.foot_vel[k, foot] - velocity[:3])
+            )
+            rot_err = rotation_error(plan.foot_rot[k, foot], qp.data.xmat[body].reshape(3, 3))
+            acc[3:] = config.swing_kp * rot_err - config.swing_kd * velocity[3:]
+            swing[foot] = acc
+        return swing
+
+    def _command(self, qp: WholeBodyQP, plan: ReferencePlan, time: float, qacc: np.ndarray, tau: np.ndarray) -> Action:
+        """The motor command of the solution (see ``WBCConfig.command``)."""
+        config, robot, dt = self.config, qp.robot, self._dt
         if config.command == "torques":
             return Action.torques(tau)
-        dt = self._dt
         if config.command == "impedance_reference":
             # PD toward the reference itself (half a step ahead), the QP's torques as feed-forward.
             if self.joint_targets is not None:  # a wrapping tracker's targets are the reference here
@@ -227,6 +254,8 @@ class WBCTracker:
             k_next = plan.index(time + dt / 2)
             return Action.impedance(plan.qpos[k_next, 7:], plan.qvel[k_next, 6:], tau)
         # PD around the QP's motion over the step, evaluated at its midpoint.
+        joints_q, joints_v = qp.data.qpos[robot.joint_qpos], qp.data.qvel[robot.joint_dof]
+        joint_acc = qacc[robot.joint_dof]
         q_mid = joints_q + joints_v * (dt / 2) + joint_acc * (dt * dt / 8)
         v_mid = joints_v + joint_acc * (dt / 2)
         return Action.impedance(q_mid, v_mid, tau)  # the robot's own joint gains
