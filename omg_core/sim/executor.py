@@ -179,6 +179,19 @@ class ExecutionResult:
         return np.linalg.norm(self.assist_wrench[:, :3], axis=1) / self.weight_n
 
     @property
+    def torque_saturation_share(self) -> float | None:
+        """Share of simulated control steps that ended with some actuator at its torque limit."""
+        steps = round(self.sim_time_s * self.config.control_hz)
+        saturated = self.extra.get("torque_saturated_steps")
+        return None if saturated is None or steps == 0 else float(saturated) / steps
+
+    @property
+    def joint_limit_share(self) -> float:
+        """Share of simulated frames with some joint outside its range by more than eps."""
+        simulated = max(self.simulated_frames, 1)
+        return float(self.joint_limit_flags[:simulated].mean())
+
+    @property
     def realtime_factor(self) -> float:
         return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else float("inf")
 
@@ -220,6 +233,9 @@ class ExecutionResult:
             "sim_time_s": self.sim_time_s,
             "realtime_factor": self.realtime_factor,
             "physics_steps": self.physics_steps,
+            "torque_saturation_share": self.torque_saturation_share,
+            "joint_limit_share": self.joint_limit_share,
+            "tracker_stats": self.extra.get("tracker"),
         }
 
 
@@ -314,11 +330,16 @@ class Executor:
         *,
         root_assist: RootAssistConfig | float | None = None,
         tracker_options: dict[str, Any] | None = None,
+        initial_state: np.ndarray | None = None,
     ) -> ExecutionResult:
         """Execute one reference (T, 36) recorded at ``fps``.
 
         root_assist: overrides ``config.root_assist``; a float is the force cap
             as a fraction of body weight with default gains.
+        initial_state: continue from a previous run's physics state
+            (``result.extra["final_state"]``, MuJoCo's integration state) instead of
+            starting from the reference's first frame; the reference is then not shifted
+            vertically. Closed-loop streaming uses this to keep one continuous simulation.
         """
         config = self.config
         if root_assist is not None:
@@ -341,7 +362,13 @@ class Executor:
             raise MotionFormatError(f"reference qpos: expected shape (T, 36), got {tuple(qpos_in.shape)}")
         scene, data, model = self.scene, self.data, self.scene.model
         reference = Reference(qpos_in, fps)  # validates: finite, unit-normalizable quaternions, >= 2 frames
-        ground_offset = self._ground_offset(reference.qpos[0], config)
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        if initial_state is not None:
+            initial_state = np.asarray(initial_state, dtype=np.float64)
+            expected = mujoco.mj_stateSize(model, spec)
+            if initial_state.shape != (expected,) or not np.isfinite(initial_state).all():
+                raise ConfigError(f"initial_state: expected {expected} finite values (mjSTATE_INTEGRATION)")
+        ground_offset = 0.0 if initial_state is not None else self._ground_offset(reference.qpos[0], config)
         reference.qpos[:, 2] += ground_offset  # a constant shift leaves the finite-difference velocities unchanged
 
         control_dt = 1.0 / config.control_hz
@@ -349,7 +376,10 @@ class Executor:
         reference.precompute(control_dt, reference.duration)
 
         mujoco.mj_resetData(model, data)
-        scene.write_state(data, reference.qpos[0], reference.qvel[0])
+        if initial_state is None:
+            scene.write_state(data, reference.qpos[0], reference.qvel[0])
+        else:
+            mujoco.mj_setState(model, data, initial_state, spec)
         mujoco.mj_forward(model, data)
         tracker_impl.reset(model, data, reference)
 
@@ -365,6 +395,7 @@ class Executor:
         criteria = config.criteria
         fall_steps_needed = int(np.ceil(criteria.persist_frames / fps * config.control_hz)) + 1
         consecutive_fall_steps = 0
+        saturated_steps = 0
         root_body = scene.root_body_id
 
         start = _time.perf_counter()
@@ -373,22 +404,29 @@ class Executor:
             action = tracker_impl.act(model, data, reference, now)
             if not isinstance(action, Action):
                 raise ConfigError(f"tracker {tracker_name!r} returned {type(action).__name__}, expected Action")
-            if not np.isfinite(action.values).all():
+            if not action.finite:
                 # A tracker that emits NaN/inf has failed: treat it like a blown-up state.
                 diverged, last_valid_row = True, step
                 break
-            scene.set_actuator_mode(action.kind)
-            if action.kind == "targets":
-                targets = np.clip(action.values, lower, upper) if config.clamp_targets_to_limits else action.values
-                data.ctrl[:] = targets
+            if action.kind == "impedance":
+                scene.set_impedance(action.kp, action.kd, action.velocities, action.feedforward, action.effort_limits)
+                data.ctrl[:] = action.values
             else:
-                data.ctrl[:] = np.clip(action.values, -scene.effort_limits, scene.effort_limits)
+                scene.set_actuator_mode(action.kind)
+                if action.kind == "targets":
+                    targets = np.clip(action.values, lower, upper) if config.clamp_targets_to_limits else action.values
+                    data.ctrl[:] = targets
+                else:
+                    data.ctrl[:] = np.clip(action.values, -scene.effort_limits, scene.effort_limits)
             if assist is not None:
                 wrench = assist.wrench(data, reference.qpos_at(now), reference.qvel_at(now))
                 data.xfrc_applied[root_body] = wrench
                 wrenches[step] = wrench
             mujoco.mj_step(model, data, nstep=config.control_substeps)
             control_steps_run += 1
+            # Torque saturation, sampled at the end of each control step (the last substep's actuator forces).
+            limits = model.actuator_forcerange[:, 1]
+            saturated_steps += bool((np.abs(data.actuator_force) >= 0.999 * limits).any())
             if any(data.warning[w].number for w in _BLOWUP_WARNINGS) or not np.isfinite(data.qpos).all():
                 # MuJoCo has reset the state after a blow-up: nothing after ``step`` is valid.
                 diverged, last_valid_row = True, step
@@ -424,6 +462,12 @@ class Executor:
         frame_wrench = wrenches[control_index]
 
         screen_result = screen(executed, self.joint_limits, criteria)
+        final_state = np.zeros(mujoco.mj_stateSize(model, spec))
+        mujoco.mj_getState(model, data, final_state, spec)
+        extra: dict[str, Any] = {"torque_saturated_steps": saturated_steps, "final_state": final_state}
+        tracker_summary = getattr(tracker_impl, "summary", None)
+        if callable(tracker_summary):
+            extra["tracker"] = tracker_summary()
         return ExecutionResult(
             qpos=executed.astype(np.float32),
             reference_qpos=reference.qpos.astype(np.float32),
@@ -439,6 +483,7 @@ class Executor:
             wall_time_s=wall,
             sim_time_s=control_steps_run * control_dt,
             physics_steps=control_steps_run * config.control_substeps,
+            extra=extra,
         )
 
     def _ground_offset(self, first_frame: np.ndarray, config: ExecutorConfig) -> float:

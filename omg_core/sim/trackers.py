@@ -8,7 +8,12 @@ simulator state and the reference, and returns an :class:`Action`:
   ``τ = Kp (q_des − q) − Kd q̇`` clipped to the effort limits, with the
   robot model's gains;
 - ``Action.torques(tau)``: joint torques (29,), clipped to the effort limits
-  and held for the control step.
+  and held for the control step;
+- ``Action.impedance(q_des, qd_des, tau_ff, kp, kd)``: the motor command of the
+  G1's low-level interface, ``τ = τ_ff + kp (q_des − q) + kd (q̇_des − q̇)``
+  evaluated at every physics substep and clipped to the effort limits
+  (``kp``/``kd`` default to the robot model's gains). Model-based trackers
+  use it to add joint feedback between their control updates.
 
 Learned trackers (e.g. an ONNX policy with its own observation builder)
 usually emit *normalized* actions; :meth:`Action.from_normalized` applies the
@@ -17,7 +22,8 @@ default pose and action scale.
 
 The built-in ``"pd"`` tracker emits the reference joint angles as targets
 (no policy, no feedback on the root): exactly the paper's joint-space PD
-tracking controller. Other trackers come from plugins implementing the
+tracking controller. The built-in ``"wbc"`` tracker is a whole-body
+inverse-dynamics QP controller (:mod:`omg_core.sim.wbc`). Other trackers come from plugins implementing the
 ``omg_register_trackers(register)`` hook (see :mod:`omg_core.plugins`) or,
 in-process, from :func:`register_tracker`.
 """
@@ -51,6 +57,7 @@ __all__ = [
 ]
 
 NUM_JOINTS = 29
+DEFAULT_TRACKER = "wbc"  # what omg track / data filter / eval and closed-loop streaming use unless told otherwise
 DEFAULT_ACTION_CLIP = 10.0  # paper, app/data_details: actions are clipped to ±10 before conversion
 
 
@@ -58,16 +65,44 @@ DEFAULT_ACTION_CLIP = 10.0  # paper, app/data_details: actions are clipped to ±
 class Action:
     """One control step's command for the 29 actuated joints (qpos joint order)."""
 
-    kind: Literal["targets", "torques"]
-    values: np.ndarray  # (29,) float64: rad for targets, N·m for torques
+    kind: Literal["targets", "torques", "impedance"]
+    values: np.ndarray  # (29,) float64: rad for targets and impedance (q_des), N·m for torques
+    # impedance only, each (29,) float64 (None: the robot model's gains for kp / kd, zeros otherwise)
+    velocities: np.ndarray | None = None  # q̇_des (rad/s)
+    feedforward: np.ndarray | None = None  # τ_ff (N·m)
+    kp: np.ndarray | None = None  # N·m/rad
+    kd: np.ndarray | None = None  # N·m·s/rad
+    effort_limits: np.ndarray | None = None  # N·m, |τ| bound of this command (None: the robot model's)
 
     def __post_init__(self) -> None:
         values = np.asarray(self.values, dtype=np.float64)
         if values.shape != (NUM_JOINTS,):
             raise ValueError(f"Action.values must have shape ({NUM_JOINTS},), got {values.shape}")
-        if self.kind not in ("targets", "torques"):
-            raise ValueError(f"Action.kind must be 'targets' or 'torques', got {self.kind!r}")
+        if self.kind not in ("targets", "torques", "impedance"):
+            raise ValueError(f"Action.kind must be 'targets', 'torques' or 'impedance', got {self.kind!r}")
         object.__setattr__(self, "values", values)
+        extras = ("velocities", "feedforward", "kp", "kd", "effort_limits")
+        for name in extras:
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if self.kind != "impedance":
+                raise ValueError(f"Action.{name} only applies to kind 'impedance', not {self.kind!r}")
+            array = np.asarray(value, dtype=np.float64)
+            if array.shape != (NUM_JOINTS,):
+                raise ValueError(f"Action.{name} must have shape ({NUM_JOINTS},), got {array.shape}")
+            if name in ("kp", "kd") and (array < 0).any():
+                raise ValueError(f"Action.{name} must be >= 0")
+            if name == "effort_limits" and not (array > 0).all():
+                raise ValueError("Action.effort_limits must be > 0")
+            object.__setattr__(self, name, array)
+
+    @property
+    def finite(self) -> bool:
+        """All command values are finite (a NaN/inf command ends the rollout)."""
+        optional = (self.velocities, self.feedforward, self.kp, self.kd, self.effort_limits)
+        arrays = [self.values] + [a for a in optional if a is not None]
+        return all(bool(np.isfinite(a).all()) for a in arrays)
 
     @classmethod
     def targets(cls, q_des: np.ndarray) -> Action:
@@ -78,6 +113,29 @@ class Action:
     def torques(cls, tau: np.ndarray) -> Action:
         """Joint torques (N·m), clipped to the effort limits by the executor."""
         return cls("torques", tau)
+
+    @classmethod
+    def impedance(
+        cls,
+        q_des: np.ndarray,
+        qd_des: np.ndarray | None = None,
+        tau_ff: np.ndarray | None = None,
+        kp: np.ndarray | None = None,
+        kd: np.ndarray | None = None,
+        effort_limits: np.ndarray | None = None,
+    ) -> Action:
+        """Motor command ``τ = τ_ff + kp (q_des − q) + kd (q̇_des − q̇)``, evaluated every physics substep.
+
+        q_des / qd_des / tau_ff: (29,) rad, rad/s (default 0), N·m (default 0);
+        kp / kd: (29,) gains (default: the robot model's); effort_limits: (29,)
+        torque bound of this command (default: the robot model's; a learned
+        policy may state the limits it was trained with). The joint range does
+        not clip ``q_des`` here: with feed-forward torque and velocity the
+        target is a point on a trajectory, not a posture.
+        """
+        return cls(
+            "impedance", q_des, velocities=qd_des, feedforward=tau_ff, kp=kp, kd=kd, effort_limits=effort_limits
+        )
 
     @classmethod
     def from_normalized(
@@ -141,7 +199,15 @@ class PDTracker:
 
 TrackerFactory = Callable[..., Tracker]
 
-_BUILTIN: dict[str, TrackerFactory] = {"pd": PDTracker}
+
+def _wbc_factory(**options: Any) -> Tracker:
+    """The built-in ``wbc`` whole-body QP controller (:mod:`omg_core.sim.wbc`; imported on first use)."""
+    from omg_core.sim.wbc import WBCTracker
+
+    return WBCTracker(**options)
+
+
+_BUILTIN: dict[str, TrackerFactory] = {"pd": PDTracker, "wbc": _wbc_factory}
 _registry: dict[str, TrackerFactory] = dict(_BUILTIN)
 _registry_lock = threading.Lock()
 
