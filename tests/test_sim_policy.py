@@ -23,7 +23,14 @@ pytest.importorskip("onnxruntime", reason="the onnx extra is not installed (pip 
 
 from onnx import TensorProto, helper  # noqa: E402
 
-from omg_core.plugins import get_tracker, register_plugin, unregister_plugin  # noqa: E402
+from omg_core.plugins import (  # noqa: E402
+    get_tracker,
+    list_trackers,
+    plugin_report,
+    register_plugin,
+    reset_plugins,
+    unregister_plugin,
+)
 from omg_core.sim.executor import Executor  # noqa: E402
 from omg_trackers import holosoma  # noqa: E402
 from omg_trackers.holosoma import WBT_LAYOUT, HolosomaWBTTracker  # noqa: E402
@@ -152,16 +159,26 @@ def test_onnx_policy_tracker_builds_holosoma_observation_and_maps_actions(tmp_pa
 
 
 def test_holosoma_plugin_registers_through_the_hook(tmp_path):
-    info = register_plugin(holosoma, name="holosoma-test")
+    # An installed omg registers the module through its entry point; a bare checkout does not. Either way
+    # the tracker must come from the plugin hook, so take it out first and register it by hand.
+    installed = {info.name for info in plugin_report() if "holosoma" in info.trackers}
+    for name in installed:
+        unregister_plugin(name)
     try:
-        assert info.trackers == ("holosoma",)
-        factory = get_tracker("holosoma")
-        path = _wbt_policy(tmp_path / "tiny.onnx", list(JOINT_NAMES))
-        assert isinstance(factory(policy=str(path)), HolosomaWBTTracker)
-        with pytest.raises(ConfigError, match="holosoma tracker options"):
-            factory(policy=str(path), no_such_option=1)
+        assert "holosoma" not in list_trackers()
+        info = register_plugin(holosoma, name="holosoma-test")
+        try:
+            assert info.trackers == ("holosoma",)
+            factory = get_tracker("holosoma")
+            path = _wbt_policy(tmp_path / "tiny.onnx", list(JOINT_NAMES))
+            assert isinstance(factory(policy=str(path)), HolosomaWBTTracker)
+            with pytest.raises(ConfigError, match="holosoma tracker options"):
+                factory(policy=str(path), no_such_option=1)
+        finally:
+            unregister_plugin("holosoma-test")
     finally:
-        unregister_plugin("holosoma-test")
+        if installed:
+            reset_plugins()  # the next load_plugins() finds the entry point again
 
 
 def test_missing_policy_files_are_named(tmp_path):

@@ -109,7 +109,7 @@ class DataRangeProjection:
     Each normalized channel is clamped to the data's range (:meth:`Normalizer.normalized_range`) and the
     root's 6D rotation is put back on the rotations (:func:`features.orthonormalize_root_rotation`), in
     ``rounds`` alternations ending on a valid rotation. The clamp alone is not enough: decoding
-    normalizes the 6D columns, and clamped but short ones decode into tilts no training frame has.
+    normalizes the 6D rows, and clamped but short ones decode into tilts no training frame has.
     """
 
     def __init__(self, normalizer: Normalizer, rounds: int = 3) -> None:

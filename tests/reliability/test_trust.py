@@ -86,12 +86,18 @@ def test_datasets_from_before_digests_still_load(dataset_copy):
     assert store.fingerprint() and len(store.clips) == 3
 
 
-def test_the_shipped_default_model_still_loads():
-    from omg_core.integrity import read_checksums
+def test_the_shipped_default_model_and_unsealed_copies_load(tmp_path):
+    import shutil
+
+    from omg_core.integrity import CHECKSUMS_NAME, read_checksums
     from omg_core.runtime.pipeline import DEFAULT_MODEL_DIR, OMG
 
-    assert read_checksums(DEFAULT_MODEL_DIR) is None  # written before SHA256SUMS: loads as it did
     assert OMG.from_pretrained().modalities
+    copy = tmp_path / "model"
+    shutil.copytree(DEFAULT_MODEL_DIR, copy)
+    (copy / CHECKSUMS_NAME).unlink(missing_ok=True)  # as written before SHA256SUMS existed: loads as it did
+    assert read_checksums(copy) is None
+    assert OMG.from_pretrained(copy).modalities
 
 
 def test_pkg_encoder_paths_stay_inside_their_package():
