@@ -1,6 +1,12 @@
-"""Stage 3 of the default model: continue training with the clips' openings oversampled, so it reads the text.
+"""Fine-tuning stages of the default model, with the clips' openings oversampled so that it reads the text.
 
     python experiments/default_model/openings.py --base RUN --data DATASET --out RUN3 [--steps 2500]
+        [--modality text|audio|pico|...] [--modality-config '{"dropout": 0.5}']
+
+``--modality`` is the modality the stage adds (zero-initialized adapter, as
+``omg finetune --modality NAME``) or, when the base has it, continues; every
+other modality of the base trains along. ``--modality-config`` overrides fields
+of its config (e.g. its dropout).
 
 Every g1-moves clip starts at rest in the same ready pose, and that is also
 where ``omg generate --text ...`` starts (the standing pose). There the
@@ -56,6 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--opening-frames", type=int, default=30, help="History starting in these first frames.")
     parser.add_argument("--opening-share", type=float, default=0.25, help="Share of samples that are openings.")
     parser.add_argument("--history-noise", type=float, default=0.3)
+    parser.add_argument("--modality", default="text", help="Modality to add (or continue): `omg finetune --modality`.")
+    parser.add_argument(
+        "--modality-config", type=json.loads, default=None, help="JSON object of config fields of that modality."
+    )
+    parser.add_argument("--lr", type=float, default=2e-4)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (1 is fastest on a busy 2-core host).")
     parser.add_argument(
         "--precision", choices=("bf16", "fp32"), default="bf16",
@@ -74,11 +85,12 @@ def main(argv: list[str] | None = None) -> int:
     config = TrainConfig.load(
         None,
         overrides={
-            "finetune": {"base": str(args.base), "modality": "text"},
+            "finetune": {"base": str(args.base), "modality": args.modality},
+            **({f"modalities.{args.modality}": args.modality_config} if args.modality_config else {}),
             "data.path": str(args.data),
             "steps": args.steps,
             "batch_size": 64,
-            "optimizer.lr": 2e-4,
+            "optimizer.lr": args.lr,
             "lr_schedule.warmup_steps": 50,
             "lr_schedule.min_lr": 1e-5,
             "ema.enabled": True,

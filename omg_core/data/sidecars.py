@@ -5,12 +5,16 @@ to the sidecar's folder; times are seconds of motion time (motion frame 0 is
 t = 0)::
 
     {
+      "group": "take_01",
       "text": [{"start": 0.0, "end": 3.2, "captions": ["a karate front kick"]}],
       "audio": {"path": "song.ogg", "offset_s": 12.5, "sample_rate": 22050,
                 "features": "clip.audio.npy", "phrase_cuts": [4.0, 8.0]},
       "human_ref": {"path": "clip.human.npy", "fps": 60.0, "offset_s": 0.0}
     }
 
+- ``group``: the clip whose train/val split this clip shares (a clip name
+  of the same source, e.g. the take a retimed or mirrored copy was made
+  from), so that derived copies never straddle the split.
 - ``text``: annotation spans (``caption`` may replace ``captions`` for one).
 - ``audio.path`` / ``offset_s``: the audio file and the audio time at motion
   frame 0 — stored as a reference; ``features``: optional precomputed
@@ -158,6 +162,7 @@ class ClipSidecar(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    group: str | None = Field(None, min_length=1, max_length=512)
     text: list[_TextSpanSpec] = Field(default_factory=list)
     audio: _AudioSpec | None = None
     human_ref: _HumanRefSpec | None = None
@@ -194,6 +199,7 @@ class LoadedSidecar:
     """A sidecar resolved against one clip: spans in frames, arrays aligned with the motion frames."""
 
     path: Path
+    group: str | None = None
     text_spans: tuple[TextSpan, ...] = ()
     phrase_cuts: tuple[int, ...] = ()
     audio: AudioRef | None = None
@@ -236,7 +242,7 @@ def load_sidecar(path: Path, *, num_frames: int, fps: float, motion_source_fps: 
             "sidecar", f"{path}: field {where}: {first['msg']} ({exc.error_count()} problems)", column=where
         ) from exc
     base = path.parent
-    loaded = LoadedSidecar(path=path, description=spec.model_dump(mode="json", exclude_none=True))
+    loaded = LoadedSidecar(path=path, group=spec.group, description=spec.model_dump(mode="json", exclude_none=True))
     files: list[Path] = [path]
 
     spans = []

@@ -185,6 +185,8 @@ class MotionFileSource:
         sidecar = sidecar_path(path)
         if sidecar.is_file():
             loaded = load_sidecar(sidecar, num_frames=motion.num_frames, fps=motion.fps, motion_source_fps=native_fps)
+            if loaded.group is not None:  # a derived copy shares its take's split
+                clip.group = f"{item.source}/{loaded.group}"
             clip.text_spans = loaded.text_spans
             clip.phrase_cuts = loaded.phrase_cuts
             clip.audio = loaded.audio

@@ -160,7 +160,7 @@ def gather_rows(
     if out is None:
         out = torch.from_numpy(np.empty(shape, dtype=first.dtype))
     target = out.numpy()
-    if rows.size and (int(rows.min()) < 0 or length < 0):
+    if rows.size and int(rows.min()) < 0:
         raise DatasetError(f"{store.root}: window rows must be >= 0, got {int(rows.min())}")
     if shards.size and (shards == shards[0]).all():
         _check_rows(store, first, int(shards[0]), rows, kind)
