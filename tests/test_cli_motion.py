@@ -52,6 +52,26 @@ def test_info_json_on_a_real_clip(capsys: pytest.CaptureFixture[str], g1_moves_d
     assert summary["validation"]["issues"] == []
 
 
+@pytest.mark.parametrize(("rows", "too_short"), [(3, True), (118, True), (119, False)])
+def test_info_says_when_a_clip_is_too_short_for_a_training_window(
+    capsys: pytest.CaptureFixture[str], g1_moves_dir: Path, tmp_path: Path, rows: int, too_short: bool
+) -> None:
+    """60 FPS rows -> frames at the 30 FPS training rate; a window needs its 60 future frames (history is clamped)."""
+    lines = (g1_moves_dir / CLIP).read_text().splitlines()[:rows]
+    path = tmp_path / "short.csv"
+    path.write_text("\n".join(lines) + "\n")
+    issues = _run_json(capsys, str(path))["validation"]["issues"]
+    short = [issue for issue in issues if issue["kind"] == "too_few_frames"]
+    if not too_short:  # 119 rows at 60 FPS = 60 frames at 30 FPS: exactly one window
+        assert short == []
+        return
+    assert len(short) == 1 and short[0]["severity"] == "warning"
+    assert "too short for one training window" in short[0]["message"]
+    assert "at least 60 frames at 30 fps" in short[0]["message"]
+    main(["motion", "info", str(path)])
+    assert "too_few_frames" in capsys.readouterr().out
+
+
 def test_native_rate_and_another_robot(
     capsys: pytest.CaptureFixture[str], g1_moves_dir: Path, g1_models_dir: Path
 ) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from omg_core.errors import MotionFormatError
+from omg_core.errors import ConfigError, MotionFormatError
 from omg_core.eval.audio_metrics import (
     audio_metrics,
     beat_align,
@@ -20,6 +20,7 @@ from omg_core.eval.audio_metrics import (
     kinetic_features,
     motion_beats,
     music_beats,
+    MEDIAN_STD_FLOOR,
     normalized_fid,
     onset_envelope_from_features,
     onset_envelope_from_waveform,
@@ -162,15 +163,21 @@ def test_normalized_fid_known_answers(g1, windows):
     assert kinetic.shape == (20, 90) and geometric.shape == (20, 32)
     assert normalized_fid(kinetic, kinetic) == pytest.approx(0.0, abs=1e-8)
     assert normalized_fid(geometric, geometric) == pytest.approx(0.0, abs=1e-8)
-    # Shifting every channel by 2 of its scale (real std, floored at 0.3 x the median std) moves the
-    # standardized mean by 2 in each of the D channels: FID = 4 D.
     std = kinetic.std(axis=0)
-    scale = np.maximum(std, 0.3 * np.median(std))
-    assert normalized_fid(kinetic, kinetic + 2.0 * scale) == pytest.approx(4.0 * 90, rel=1e-6)
+    # The literature's (Bailando / EDGE) default: channels divided by std + 1e-10, so shifting every
+    # channel by 2 of its std moves the standardized mean by 2 in each of the D channels: FID = 4 D.
+    assert normalized_fid(kinetic, kinetic + 2.0 * std) == pytest.approx(4.0 * 90, rel=1e-6)
+    # The named option: std floored at 0.3 x the median std.
+    scale = np.maximum(std, MEDIAN_STD_FLOOR * np.median(std))
+    assert normalized_fid(kinetic, kinetic + 2.0 * scale, MEDIAN_STD_FLOOR) == pytest.approx(4.0 * 90, rel=1e-6)
     tiny = np.argmin(std)  # a near-constant channel cannot dominate: its shift counts at most (2 std / floor)²
     shifted = kinetic.copy()
     shifted[:, tiny] += 2.0 * std[tiny]
-    assert normalized_fid(kinetic, shifted) == pytest.approx((2.0 * std[tiny] / scale[tiny]) ** 2, rel=1e-6)
+    floored = normalized_fid(kinetic, shifted, MEDIAN_STD_FLOOR)
+    assert floored == pytest.approx((2.0 * std[tiny] / scale[tiny]) ** 2, rel=1e-6)
+    assert normalized_fid(kinetic, shifted) == pytest.approx(4.0, rel=1e-6)  # without the floor it counts fully
+    with pytest.raises(ConfigError, match="std_floor"):
+        normalized_fid(kinetic, kinetic, 0.0)
     batch_k, batch_g = fid_features(list(windows[:3]), FPS, g1)
     np.testing.assert_allclose(batch_k, kinetic[:3])
     np.testing.assert_allclose(batch_g, geometric[:3])

@@ -178,6 +178,24 @@ def test_resolve_guidance_follows_the_paper_defaults():
             resolve_guidance(bad, ["text"], defaults)
     with pytest.raises(ConfigError, match="not a modality of this model"):
         resolve_guidance({"video": 1.0}, ["text"], defaults, known=["text", "audio"])
+
+
+def test_resolve_guidance_paper_scales_for_each_lone_modality():
+    """Paper app. "Classifier-Free Guidance": human reference alone 2.0, any other single modality 2.5,
+    text 3.0 + audio 1.5 composed; a checkpoint's recommendation and an explicit scale still win."""
+    defaults = {"text": 3.0, "audio": 1.5, "human_ref": 2.0, "pico": 2.0}
+    assert resolve_guidance(None, ["human_ref"], defaults) == Guidance.global_scale(2.0)  # registered default
+    for name in ("text", "audio", "pico"):
+        assert resolve_guidance(None, [name], defaults) == Guidance.global_scale(2.5)
+    composed = resolve_guidance(None, ["text", "audio"], defaults).plan(["text", "audio"])
+    assert composed.scales == (3.0, 1.5)
+    assert resolve_guidance(None, ["human_ref"], defaults, solo_scales={}) == Guidance.global_scale(2.5)
+    assert resolve_guidance(None, ["audio"], defaults, solo_scales={"audio": 1.7}) == Guidance.global_scale(1.7)
+    assert resolve_guidance(None, ["human_ref"], defaults, recommended={"human_ref": 1.5}) == Guidance.global_scale(1.5)
+    assert resolve_guidance(3.0, ["human_ref"], defaults) == Guidance.global_scale(3.0)
+    # the official profile keeps the release's per-modality defaults for a lone modality
+    official = resolve_guidance(None, ["human_ref"], defaults, lone_modality_global=False)
+    assert official.plan(["human_ref"]).scales == (2.0,)
     with pytest.raises(ConfigError, match="expected a number"):
         resolve_guidance(True, ["text"], defaults)
 

@@ -135,6 +135,23 @@ def evaluate(
             help="Keep each denoising step's x0 in the training data's range (default: the model's; see omg generate).",
         ),
     ] = None,
+    pairing: Annotated[
+        str,
+        typer.Option(
+            "--pairing",
+            help="matched (each window's own condition) or shuffled (another window's condition, scored against its "
+            "own: does the model follow the condition?).",
+        ),
+    ] = "matched",
+    fid_std_floor: Annotated[
+        float | None,
+        typer.Option(
+            "--fid-std-floor",
+            min=0.0,
+            help="Task audio: floor each feature's std at this fraction of the median std before FID_k / FID_g "
+            "(default: none, the literature's std + 1e-10; 0.3 was our former default).",
+        ),
+    ] = None,
     no_sim: Annotated[bool, typer.Option("--no-sim", help="Skip the tracker (no tracker-executed columns).")] = False,
     tracker: Annotated[str, typer.Option("--tracker", help="Tracker that executes the motions.")] = "pd",
     root_assist: Annotated[
@@ -179,6 +196,10 @@ def evaluate(
         raise ConfigError(f"omg eval: --split must be val, train or all, got {split!r}")
     if baseline not in BASELINES:
         raise ConfigError(f"omg eval: --baseline must be one of {', '.join(BASELINES)}, got {baseline!r}")
+    if pairing not in ("matched", "shuffled"):
+        raise ConfigError(f"omg eval: --pairing must be matched or shuffled, got {pairing!r}")
+    if fid_std_floor is not None and fid_std_floor <= 0:
+        raise ConfigError(f"omg eval: --fid-std-floor must be > 0, got {fid_std_floor}")
     parsed_guidance: float | str | None = guidance
     if guidance is not None:
         try:
@@ -200,6 +221,8 @@ def evaluate(
         baseline=baseline,  # type: ignore[arg-type]
         rollout_seconds=rollout_seconds,
         execute_seconds=execute_seconds,
+        pairing=pairing,  # type: ignore[arg-type]
+        fid_std_floor=fid_std_floor,
         upright=UprightCriteria(pelvis_height_min_m=upright_height, torso_tilt_max_deg=upright_tilt),
     )
     if manifest_only:

@@ -48,6 +48,35 @@ def _fk_checks(robot: G1, motion: Motion) -> tuple[dict[str, dict[str, Any]], np
     return feet, body_pos
 
 
+def _check_window_length(native: Motion, report: ValidationReport) -> None:
+    """A warning when the clip cannot give one training window (``omg data build`` would drop it).
+
+    A window is ``history`` frames then ``future`` frames at the training rate (30 FPS); the history is
+    clamped at the clip's first frame (the official codec), so a clip needs only the ``future`` frames.
+    """
+    from omg_core.data.options import WindowOptions
+    from omg_core.motion.io import DEFAULT_FPS
+    from omg_core.motion.validation import IssueKind, Severity, ValidationIssue
+
+    window = WindowOptions()
+    training_fps = DEFAULT_FPS
+    frames = int(np.floor((native.num_frames - 1) * training_fps / native.fps + 1e-9)) + 1 if native.num_frames else 0
+    if frames >= window.future:
+        return
+    report.add(
+        ValidationIssue(
+            IssueKind.TOO_FEW_FRAMES,
+            f"{native.num_frames} frames at {native.fps:g} fps ({native.duration:.2f} s, {frames} frames at "
+            f"{training_fps:g} fps) is too short for one training window: a window predicts {window.future} frames "
+            f"({window.future / training_fps:g} s at {training_fps:g} fps) after {window.history} history frames "
+            "(clamped at the clip's start), so a clip needs at least "
+            f"{window.future} frames at {training_fps:g} fps; `omg data build` drops it",
+            severity=Severity.WARNING,
+            count=native.num_frames,
+        )
+    )
+
+
 def motion_summary(
     native: Motion,
     robot: G1,
@@ -82,6 +111,7 @@ def motion_summary(
                 "max_excess": violation.max_excess if violation else 0.0,
             }
         )
+    _check_window_length(native, report)
     feet, _ = _fk_checks(robot, motion)
     summary: dict[str, Any] = {
         "file": str(native.source) if native.source is not None else None,

@@ -55,10 +55,12 @@ the G1 (both on positions relative to the first frame's root):
   velocity of their 4th point relative to the 3rd, as Müller defines them.
 
 Both sets are standardized with the *real* set's mean and std before the
-Fréchet distance (as Bailando), with each channel's std floored at 0.3 x the
-median channel std (Bailando's ``std + 1e-10`` lets a relation that fires in
-one real window out of a hundred dominate the distance; see
-:func:`normalized_fid`).
+Fréchet distance, by default exactly as Bailando's and EDGE's evaluation code
+does it (``(x − μ_real) / (σ_real + 1e-10)``), so the numbers compare with
+published ones. The named option ``std_floor`` (:data:`MEDIAN_STD_FLOOR` = 0.3)
+instead floors each channel's std at that fraction of the median channel std:
+with the literature's definition a relation that fires in one real window out
+of a hundred dominates the distance (see :func:`normalized_fid`).
 
 **PFC** (EDGE's physical foot contact score): with the root (pelvis)
 acceleration ``a_t`` (its vertical part clamped at 0), ``Â_t = ‖a_t‖ / max_t‖a_t‖``
@@ -96,6 +98,8 @@ __all__ = [
     "kinetic_features",
     "motion_beats",
     "music_beats",
+    "LITERATURE_FID_EPS",
+    "MEDIAN_STD_FLOOR",
     "normalized_fid",
     "onset_envelope_from_features",
     "onset_envelope_from_waveform",
@@ -110,6 +114,8 @@ _FEATURE_BANDS = 32
 _FEATURE_DIM = 35
 _FEATURE_WINDOW_S = 0.05  # the 35-D extractor's window, starting at the frame's hop
 _LN_TO_DB = 10.0 / math.log(10.0)
+LITERATURE_FID_EPS = 1e-10  # Bailando / EDGE: features / (std + 1e-10)
+MEDIAN_STD_FLOOR = 0.3  # the optional floor: std at least 0.3 x the median channel std
 
 
 # ----------------------------------------------------------------------------- onset envelopes
@@ -658,15 +664,18 @@ def fid_features(
     return kinetic, geometric
 
 
-def normalized_fid(real: np.ndarray, generated: np.ndarray, spread_floor: float = 0.3) -> float:
-    """Fréchet distance after standardizing both sets with the real set's mean and (floored) std.
+def normalized_fid(real: np.ndarray, generated: np.ndarray, std_floor: float | None = None) -> float:
+    """Fréchet distance after standardizing both sets with the real set's mean and std.
 
-    A channel's scale is ``max(std_c, spread_floor · median_c' std_c')``: a
-    feature that (almost) never varies over the real set is scaled as if it
-    had ``spread_floor`` of the typical spread, so sampling noise in a rarely
-    firing relation cannot dominate the distance (on two halves of 175 real
-    g1-moves windows, FID_g is 58 with a floor of 0.1, 10 with 0.3 — the
-    same as FID_k's 10).
+    std_floor None (default): the literature's definition (Bailando's and EDGE's
+    ``quantized_metrics``): each channel is divided by ``std_c + 1e-10``.
+    std_floor f: each channel's scale is ``max(std_c, f · median_c' std_c')``, so a
+    feature that (almost) never varies over the real set is scaled as if it had
+    ``f`` of the typical spread and sampling noise in a rarely firing relation
+    cannot dominate the distance (on two halves of 175 real g1-moves windows,
+    FID_g is 58 with a floor of 0.1, 10 with :data:`MEDIAN_STD_FLOOR` = 0.3 —
+    the same as FID_k's 10). Numbers with a floor are not comparable with
+    published ones; say which was used.
     """
     real = np.asarray(real, dtype=np.float64)
     generated = np.asarray(generated, dtype=np.float64)
@@ -674,8 +683,13 @@ def normalized_fid(real: np.ndarray, generated: np.ndarray, spread_floor: float 
         raise MotionFormatError(f"FID: feature sets must be (N, D) and (M, D), got {real.shape} and {generated.shape}")
     mean = real.mean(axis=0)
     std = real.std(axis=0)
-    typical = float(np.median(std))
-    scale = np.maximum(std, spread_floor * typical) if typical > 0 else np.where(std > 0, std, 1.0)
+    if std_floor is None:
+        scale = std + LITERATURE_FID_EPS
+    else:
+        if isinstance(std_floor, bool) or not (math.isfinite(std_floor) and std_floor > 0):
+            raise ConfigError(f"FID std_floor: expected a number > 0 (or None for the literature's), got {std_floor!r}")
+        typical = float(np.median(std))
+        scale = np.maximum(std, std_floor * typical) if typical > 0 else np.where(std > 0, std, 1.0)
     mu_r, sigma_r = gaussian_statistics((real - mean) / scale, "real features")
     mu_g, sigma_g = gaussian_statistics((generated - mean) / scale, "generated features")
     return frechet_distance_from_stats(mu_r, sigma_r, mu_g, sigma_g)
@@ -737,8 +751,12 @@ def audio_metrics(
     fps: float = 30.0,
     g1: Any = None,
     real_music: Sequence[np.ndarray] | None = None,
+    fid_std_floor: float | None = None,
 ) -> AudioMetrics:
     """BeatAlign, FID_k, FID_g and PFC of generated motions against real ones.
+
+    fid_std_floor: None (default) for the literature's FID_k / FID_g; a number for the
+    median std floor of :func:`normalized_fid` (e.g. :data:`MEDIAN_STD_FLOOR`).
 
     music: beat times (s) for each generated motion (from :func:`music_beats`).
     real_music: beat times for each real motion (default: ``music`` when the
@@ -757,8 +775,8 @@ def audio_metrics(
     real_k, real_g = fid_features(real, fps, robot)
     return AudioMetrics(
         beat_align=score,
-        fid_k=normalized_fid(real_k, gen_k),
-        fid_g=normalized_fid(real_g, gen_g),
+        fid_k=normalized_fid(real_k, gen_k, fid_std_floor),
+        fid_g=normalized_fid(real_g, gen_g, fid_std_floor),
         pfc=pfc(generated, fps, robot),
         real_beat_align=real_score,
         real_pfc=pfc(real, fps, robot),

@@ -132,6 +132,17 @@ class EvalConfig(BaseModel):
     r_precision_batch: int = Field(32, ge=2)
     diversity_pairs: int = Field(300, ge=1)
     music_beats: Literal["beats", "onsets"] = "beats"
+    fid_std_floor: float | None = Field(
+        None,
+        gt=0.0,
+        description="audio task: None for the literature's FID_k / FID_g (Bailando, EDGE: std + 1e-10); a number "
+        "floors each feature's std at that fraction of the median std (0.3 was our former default)",
+    )
+    pairing: Literal["matched", "shuffled"] = Field(
+        "matched",
+        description="matched: each window is generated from its own condition; shuffled: from another window's "
+        "(a seeded derangement), scored against its own: the control for whether the model follows the condition",
+    )
     baseline: Baseline = Field(
         "repeat-last", description="baseline row evaluated next to the model: repeat-last (the last history frame "
         "held) or none"
@@ -895,10 +906,14 @@ def _generate(
         raise ConfigError(f"task {config.task!r}: the model has no {config.task!r} modality (it has: {pipe.modalities})")
     conditioned = not rollout or "text" in pipe.modalities  # a rollout follows the caption when it can
     num_draws, count = config.samples_per_window, len(samples)
+    source = shuffled_pairing(count, config.seed) if config.pairing == "shuffled" else np.arange(count)
     generated = np.full((num_draws, count, frames, 36), np.nan, dtype=np.float64)
     begin = time.perf_counter()
     for position, sample in enumerate(samples):
-        inputs = _condition_inputs(config.task, dataset, sample, truth_all[position, history:], g1) if conditioned else {}
+        other = int(source[position])  # the window whose condition this one is generated from
+        inputs = (
+            _condition_inputs(config.task, dataset, samples[other], truth_all[other, history:], g1) if conditioned else {}
+        )
         for draw in range(num_draws):
             report("generate", position * num_draws + draw, count * num_draws)
             motion = pipe.generate(
@@ -921,6 +936,16 @@ def _generate(
     if rollout:
         timings["plans"] = float(len(samples) * math.ceil(frames / max(1, round(config.execute_seconds * fps))))
     return generated
+
+
+def shuffled_pairing(count: int, seed: int) -> np.ndarray:
+    """A seeded derangement of ``range(count)``: window i takes the condition of window ``out[i] != i``."""
+    if count < 2:
+        raise ConfigError(f"shuffled pairing needs at least 2 windows, got {count}")
+    order = np.random.default_rng([seed, 0x5EED]).permutation(count)
+    out = np.empty(count, dtype=np.int64)
+    out[order] = np.roll(order, -1)  # each window in the cycle takes the next one's condition
+    return out
 
 
 def _text_columns(
@@ -999,7 +1024,7 @@ def _audio_columns(
 ) -> tuple[dict[str, float | None], dict[str, float | None], dict[str, Any]]:
     from omg_core.eval.audio_metrics import audio_metrics
 
-    result = audio_metrics(motions, truth, music, fps=fps, g1=g1)
+    result = audio_metrics(motions, truth, music, fps=fps, g1=g1, fid_std_floor=config.fid_std_floor)
     metrics = {
         "beat_align": _clean(result.beat_align),
         "fid_k": _clean(result.fid_k),
@@ -1011,5 +1036,6 @@ def _audio_columns(
         "num_with_music_beats": result.num_with_music_beats,
         "music_beats_per_window": float(np.mean([len(b) for b in music])),
         "beat_method": config.music_beats,
+        "fid": "literature (std + 1e-10)" if config.fid_std_floor is None else f"std floor {config.fid_std_floor:g} x median",
     }
     return metrics, reference, details

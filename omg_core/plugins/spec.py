@@ -95,6 +95,12 @@ class ModalityConfig(BaseModel):
         ge=0.0,
         description="Default classifier-free guidance scale of this modality's branch at inference.",
     )
+    solo_guidance_scale: float | None = Field(
+        None,
+        ge=0.0,
+        description="The single global guidance scale used when this modality is a plan's only condition "
+        "(None: the paper's single-modality default 2.5).",
+    )
 
     # Field validators are inherited by name, so the ranges hold even when a subclass redefines
     # the field with only a new default (``dropout: float = 0.3``), which drops Field(ge=, le=).
@@ -105,11 +111,11 @@ class ModalityConfig(BaseModel):
             raise ValueError(f"dropout must be a probability in [0, 1], got {value}")
         return value
 
-    @field_validator("guidance_scale")
+    @field_validator("guidance_scale", "solo_guidance_scale")
     @classmethod
-    def _guidance_scale_is_non_negative(cls, value: float) -> float:
-        if not (math.isfinite(value) and value >= 0.0):
-            raise ValueError(f"guidance_scale must be finite and >= 0, got {value}")
+    def _guidance_scale_is_non_negative(cls, value: float | None) -> float | None:
+        if value is not None and not (math.isfinite(value) and value >= 0.0):
+            raise ValueError(f"guidance scales must be finite and >= 0, got {value}")
         return value
 
 

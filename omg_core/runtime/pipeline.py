@@ -280,13 +280,15 @@ def resolve_guidance(
     known: list[str] | None = None,
     recommended: Mapping[str, float] | None = None,
     lone_modality_global: bool = True,
+    solo_scales: Mapping[str, float] | None = None,
 ) -> Guidance:
     """The :class:`Guidance` for a plan whose conditions are ``present``.
 
-    spec: None -> the paper's defaults: no CFG without modalities, one global scale
-        (2.5) for a single modality, per-modality scales (each modality's configured
-        default, e.g. text 3.0 + audio 1.5) for several; ``recommended`` scales (the
-        checkpoint's ``recommended_guidance``) replace both for the modalities they name;
+    spec: None -> the paper's defaults: no CFG without modalities, one global scale for a
+        single modality (its ``solo_scales`` entry, e.g. human_ref 2.0, else 2.5),
+        per-modality scales (each modality's configured default, e.g. text 3.0 + audio 1.5)
+        for several; ``recommended`` scales (the checkpoint's ``recommended_guidance``)
+        replace both for the modalities they name;
         a number -> one global scale;
         ``{name: scale}`` or ``"text=3,audio=1.5"`` -> per-modality branches (scales
         for modalities absent from this plan are ignored, the others fall back to
@@ -294,8 +296,12 @@ def resolve_guidance(
     known: modality names that may appear in a mapping (default: any).
     lone_modality_global: False (the official profile): a lone modality without a scale is guided by
         its configured per-modality scale, as the official release does, not by the global 2.5.
+    solo_scales: per modality, the global scale of a plan it conditions alone (the model's modality
+        configs' ``solo_guidance_scale``; None: the registered plugins' default configs); modalities
+        without one get :data:`DEFAULT_GUIDANCE_SCALE`.
     """
     recommended = dict(recommended or {})
+    solo = dict(solo_scales) if solo_scales is not None else _registered_solo_scales(present)
     if isinstance(spec, str):
         spec = _parse_guidance_text(spec)
     if isinstance(spec, Guidance):
@@ -310,7 +316,8 @@ def resolve_guidance(
         if not present:
             return Guidance.none()
         if len(present) == 1 and lone_modality_global:
-            return Guidance.global_scale(recommended.get(present[0], DEFAULT_GUIDANCE_SCALE))
+            lone = present[0]
+            return Guidance.global_scale(recommended.get(lone, solo.get(lone, DEFAULT_GUIDANCE_SCALE)))
         return Guidance.from_modality_defaults({**default_scales, **recommended})
     if isinstance(spec, bool):
         raise ConfigError(f"guidance: expected a number, a {{modality: scale}} mapping or a Guidance, got {spec!r}")
@@ -334,6 +341,19 @@ def resolve_guidance(
         f"guidance: expected None, a number, a {{modality: scale}} mapping, 'text=3,audio=1.5' or a Guidance, "
         f"got {type(spec).__name__}"
     )
+
+
+def _registered_solo_scales(names: list[str]) -> dict[str, float]:
+    """``solo_guidance_scale`` of the registered default config of each of ``names`` that sets one."""
+    scales = {}
+    for name in names:
+        try:
+            scale = get_modality(name).default_config().solo_guidance_scale
+        except Exception:  # not a registered modality (a test spec, a broken plugin): the paper's 2.5
+            continue
+        if scale is not None:
+            scales[name] = float(scale)
+    return scales
 
 
 def _guidance_request(spec: GuidanceSpec) -> Any:
@@ -527,6 +547,14 @@ class OMG:
         """Each modality's configured scale (its branch's weight when several guide a plan)."""
         return {name: float(config.guidance_scale) for name, config in self.model.modality_configs.items()}
 
+    def solo_guidance_scales(self) -> dict[str, float]:
+        """The global scale of a plan each modality conditions alone, where its config sets one (else 2.5)."""
+        return {
+            name: float(config.solo_guidance_scale)
+            for name, config in self.model.modality_configs.items()
+            if config.solo_guidance_scale is not None
+        }
+
     @property
     def recommended_guidance(self) -> dict[str, float]:
         """The scales the checkpoint was tuned for (``config.json: recommended_guidance``); {}: the paper's.
@@ -674,6 +702,7 @@ class OMG:
             known=self.modalities,
             recommended=self.recommended_guidance,
             lone_modality_global=self.profile.lone_modality_global,
+            solo_scales=self.solo_guidance_scales(),
         )
         shape = (1, horizon, self.model.config.feature_dim)
         x_T = None if initial_noise is None else torch.as_tensor(initial_noise, dtype=torch.float32).reshape(shape)

@@ -14,13 +14,15 @@ __all__ = ["HumanRefConfig"]
 class HumanRefConfig(ModalityConfig):
     """22 canonicalized human joints per future frame (66-D) through an MLP and a zero-init per-layer FiLM adapter.
 
-    The paper drops the modality with p = 0.5 in training; the guidance default is 2.0.
+    The paper drops the modality with p = 0.5 in training and guides human-reference generation with
+    ω_human = 2.0, alone (the global scale of a human_ref-only plan) and composed alike.
     """
 
     kind: Literal["human_ref"] = "human_ref"
     # Paper (app. "Omni-Modal Condition Encoders"): human-reference conditioning dropped with p = 0.5.
     dropout: float = 0.5
     guidance_scale: float = 2.0
+    solo_guidance_scale: float | None = 2.0
     encoder_dim: int | None = Field(
         None, ge=1, le=8192, description="Width of the per-frame MLP encoder; None = the backbone width."
     )
