@@ -83,7 +83,7 @@ def check_modality(
     adapter build and produce the interface's type and shapes (frame:
     FrameModulation params ``[B,num_layers,H,k*hidden_dim]``; context:
     ContextTokens ``[B,N,hidden_dim]``); a fresh frame adapter emits exactly
-    zero params and a context gate is None or >= 0; ``null_condition`` has an
+    zero params and a context gate is None or finite; ``null_condition`` has an
     all-False mask and, like ``drop(condition, keep=False)``, masks every
     output frame / token; every trainable parameter gets a gradient; and a
     ``safetensors`` save/load of the modules into a fresh build reproduces
@@ -189,7 +189,7 @@ def _run_checks(
                 "(omg_core.model.adapters.zero_module)",
             )
         elif output.gate is not None:
-            checker.expect(bool(output.gate >= 0), f"context gate must be >= 0, got {float(output.gate):.6g}")
+            checker.expect(bool(torch.isfinite(output.gate)), f"context gate must be finite, got {float(output.gate):.6g}")
 
         for what, absent in (
             ("null_condition()", null),
@@ -240,7 +240,7 @@ def _run_checks(
     )
     loss = values.square().sum()
     if spec.interface == "context" and output.gate is not None:
-        loss = loss + output.gate  # the gate acts inside the backbone's attention, not on the tokens
+        loss = loss + output.gate  # the gate scales the backbone's gated attention, not the tokens
     loss.backward()
     missing = [name for name, p in trainable if p.grad is None]
     checker.expect(not missing, f"trainable parameters receive no gradient (unused?): {missing}")

@@ -164,22 +164,19 @@ def test_context_projector_tokens_and_gate(model: MotionDiT) -> None:
     assert ContextProjector(48, d).gate is None and ContextProjector(48, d)(_features(48, 4), mask[:, :4]).gate is None
 
 
-def test_context_projector_gate_stays_non_negative() -> None:
+def test_context_projector_gate_is_a_plain_learnable_scalar() -> None:
     projector = ContextProjector(8, 16, gate_init=0.05)
-    optimizer = torch.optim.SGD(projector.parameters(), lr=1e4)
-    for _ in range(3):  # huge steps push the gate's parameter far in both directions
-        optimizer.zero_grad()
-        projector.gate.mul(1e3).backward()
-        optimizer.step()
-        assert projector.gate.item() >= 0.0
-    with torch.no_grad():
-        projector.log_gate.fill_(-1e4)  # exp underflows to exactly 0: the tokens are then off
-    assert projector.gate.item() == 0.0
+    assert isinstance(projector.gate, torch.nn.Parameter) and projector.gate.item() == pytest.approx(0.05)
+    optimizer = torch.optim.SGD(projector.parameters(), lr=0.1)
+    optimizer.zero_grad()
+    projector(_features(8, length=4), torch.ones(B, 4, dtype=torch.bool)).gate.backward()
+    optimizer.step()  # d(gate)/d(gate) = 1: one step of lr 0.1 moves it by exactly 0.1 (no log parametrization)
+    assert projector.gate.item() == pytest.approx(-0.05)
 
 
-@pytest.mark.parametrize("gate_init", [0.0, -0.5, float("nan"), float("inf")])
+@pytest.mark.parametrize("gate_init", [float("nan"), float("inf")])
 def test_context_projector_rejects_bad_gate_init(gate_init: float) -> None:
-    with pytest.raises(ConfigError, match="gate_init: expected a finite value > 0"):
+    with pytest.raises(ConfigError, match="gate_init: expected a finite value"):
         ContextProjector(8, 16, gate_init=gate_init)
 
 
@@ -197,9 +194,8 @@ def test_context_projector_in_the_model(model: MotionDiT) -> None:
         out = model(x_t, t, history, [projector(patches, mask)])
         assert torch.equal(out, model(x_t, t, history, [projector(garbage, mask)]))
         torch.testing.assert_close(out[0], model(x_t, t, history)[0], rtol=1e-6, atol=1e-6)
-        projector.log_gate.fill_(-1e4)  # gate 0
-        torch.testing.assert_close(model(x_t, t, history, [projector(patches, mask)]), model(x_t, t, history),
-                                   rtol=1e-6, atol=1e-6)
+        projector.gate.fill_(0.0)  # gate 0: the gated attention adds exactly nothing
+        assert torch.equal(model(x_t, t, history, [projector(patches, mask)]), model(x_t, t, history))
 
 
 def test_weight_decay_groups_across_backbone_and_adapters(model: MotionDiT) -> None:
@@ -213,7 +209,7 @@ def test_weight_decay_groups_across_backbone_and_adapters(model: MotionDiT) -> N
     every = {id(p) for m in (model, adapter, projector) for p in m.parameters()}
     assert decay_ids | no_decay_ids == every and len(decay["params"]) + len(no_decay["params"]) == len(every)
     assert {id(adapter.fc1.weight), id(adapter.fc2.weight), id(projector.proj.weight)} <= decay_ids
-    assert {id(projector.log_gate), id(projector.norm.weight), id(adapter.input_norm.bias)} <= no_decay_ids
+    assert {id(projector.gate), id(projector.norm.weight), id(adapter.input_norm.bias)} <= no_decay_ids
 
 
 # ---------------------------------------------------------------------------- contract types

@@ -526,7 +526,7 @@ def test_tiny_model_trains_one_step_and_generates(source, request, motion_window
     assert torch.isfinite(loss)
     vision_after = dict(model.modality_modules["vision"].named_parameters())
     changed = {name for name, p in vision_after.items() if not torch.equal(p, vision_before[name])}
-    assert {"adapter.log_gate", "encoder.patch_embed.weight", "encoder.command_embed.weight"} <= changed
+    assert {"adapter.gate", "encoder.patch_embed.weight", "encoder.command_embed.weight"} <= changed
 
     model.eval()
     samples = {}
@@ -578,7 +578,7 @@ def test_save_and_load_pretrained_gives_identical_outputs(tmp_path, motion_windo
     t = torch.tensor([0, 250, 500, 999])
     with torch.no_grad():
         assert torch.equal(model(x0, t, conditions), loaded(x0, t, conditions))
-    gates = [m.modality_modules["vision"].adapter.log_gate for m in (model, loaded)]
+    gates = [m.modality_modules["vision"].adapter.gate for m in (model, loaded)]
     assert torch.equal(gates[0], gates[1])
 
 

@@ -185,8 +185,10 @@ def test_cached_and_uncached_are_identical() -> None:
     modulations = [_modulation(model, "film"), _modulation(model, "adaln", seed=4, scale=0.2)]
     with torch.no_grad():
         cache = model.encode_context(history, context)
-        assert cache.num_tokens == L + 7 + 4 and cache.bias.shape == (B, 1, 1, L + 11)
-        assert len(cache.kv) == model.config.num_layers
+        # the gated tokens have their own attention: not in the shared context
+        assert cache.num_tokens == L + 7 and cache.bias.shape == (B, 1, 1, L + 7)
+        assert cache.gated_bias is not None and cache.gated_bias.shape == (B, 1, 1, 4)
+        assert len(cache.kv) == len(cache.gated_kv) == model.config.num_layers
         for step, tau in enumerate((999, 500, 20, 0)):
             noisy = x_t * (1 - step / 4)
             t_step = torch.full((B,), tau)
@@ -288,18 +290,38 @@ def test_gate_zero_equals_not_passing_tokens() -> None:
     extra = _tokens(model, 4)
     with torch.no_grad():
         reference = model(x_t, t, history, [text])
-        gated_off = model(x_t, t, history, [text, _tokens(model, 4, gate=0.0)])
-        # gate 0 is exactly a False mask (both are a -inf bias) ...
-        masked_off = model(x_t, t, history, [text, ContextTokens(extra.tokens, torch.zeros_like(extra.mask))])
-        assert torch.equal(gated_off, masked_off)
-        # ... and equals leaving the tokens out, up to the attention's summation order (~1 ulp).
-        torch.testing.assert_close(gated_off, reference, rtol=1e-6, atol=1e-6)
-        assert torch.equal(model(x_t, t, history, [text, _tokens(model, 4, gate=1.0)]),
-                           model(x_t, t, history, [text, _tokens(model, 4)]))
+        # Gated tokens get their own attention, added to the shared one: gate 0 adds exactly nothing,
+        # and neither do gated tokens that are all masked.
+        assert torch.equal(model(x_t, t, history, [text, _tokens(model, 4, gate=0.0)]), reference)
+        masked = ContextTokens(extra.tokens, torch.zeros_like(extra.mask), torch.tensor(0.5))
+        assert torch.equal(model(x_t, t, history, [text, masked]), reference)
         small = model(x_t, t, history, [text, _tokens(model, 4, gate=0.05)])
         large = model(x_t, t, history, [text, _tokens(model, 4, gate=5.0)])
-    # A larger gate moves the output further from the gate-0 output.
-    assert (small - reference).abs().mean() < (large - reference).abs().mean()
+        ungated = model(x_t, t, history, [text, _tokens(model, 4)])
+    # A larger gate moves the output further; gated (separate softmax) is not the shared attention.
+    assert 0 < (small - reference).abs().mean() < (large - reference).abs().mean()
+    assert not torch.allclose(model(x_t, t, history, [text, _tokens(model, 4, gate=1.0)]), ungated)
+
+
+def test_gated_context_is_a_separate_scaled_attention() -> None:
+    """Output = shared cross-attention + gate x an attention over the gated tokens alone (one out_proj)."""
+    model = _tiny()
+    _, _, history = _inputs()
+    block = model.blocks[0]
+    text, vision = _tokens(model, 6, seed=11), _tokens(model, 5, seed=3, gate=0.05)
+    x = torch.randn(B, H, model.config.hidden_dim)
+    with torch.no_grad():
+        cache = model.encode_context(history, [text, vision])
+        key, value = cache.kv[0]
+        gated_key, gated_value = cache.gated_kv[0]
+        got = block.cross_attn(x, key, value, cache.bias, gated_key, gated_value, cache.gated_bias)
+        attn = block.cross_attn
+        q = attn.q_proj(x).view(B, H, attn.num_heads, attn.head_dim).transpose(1, 2)
+        shared = torch.nn.functional.scaled_dot_product_attention(q, key, value, attn_mask=cache.bias)
+        own_key, own_value = attn.project_kv(vision.tokens)  # the vision tokens alone, ungated
+        visual = torch.nn.functional.scaled_dot_product_attention(q, own_key, own_value)
+        expected = attn.out_proj((shared + 0.05 * visual).transpose(1, 2).reshape(B, H, -1))
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
 
 
 def test_gate_receives_gradient() -> None:
@@ -311,7 +333,7 @@ def test_gate_receives_gradient() -> None:
     assert gate.grad is not None and gate.grad.abs() > 0
 
 
-@pytest.mark.parametrize("bad_gate", [-0.1, float("nan"), float("inf")])
+@pytest.mark.parametrize("bad_gate", [float("nan"), float("inf")])
 def test_invalid_gate_is_rejected(bad_gate: float) -> None:
     model = _tiny()
     x_t, t, history = _inputs()
@@ -489,7 +511,7 @@ def test_freeze_backbone() -> None:
             assert param.grad is not None, name
     # The zero-initialized layer gets the gradient first (the layers before it see W=0).
     assert adapter.fc2.weight.grad.abs().sum() > 0
-    assert projector.proj.weight.grad.abs().sum() > 0 and projector.log_gate.grad.abs() > 0
+    assert projector.proj.weight.grad.abs().sum() > 0 and projector.gate.grad.abs() > 0
 
 
 def test_optimizer_groups_partition_trainable_parameters() -> None:

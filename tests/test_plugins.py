@@ -781,23 +781,23 @@ def test_check_modality_catches_contract_breaches(overrides, message):
     assert str(excinfo.value).startswith("check_modality(")
 
 
-class _NegativeGate(nn.Module):
+class _NonFiniteGate(nn.Module):
     def __init__(self, hidden_dim):
         super().__init__()
         self.projector = ContextProjector(8, hidden_dim)
 
     def forward(self, features, mask):
         tokens = self.projector(features, mask)
-        return ContextTokens(tokens.tokens, tokens.mask, gate=torch.tensor(-0.5))
+        return ContextTokens(tokens.tokens, tokens.mask, gate=torch.tensor(float("nan")))
 
 
 def test_check_modality_catches_context_breaches(constant_plugin):
-    class NegativeGate(constant_plugin.TagSpec):
+    class NonFiniteGate(constant_plugin.TagSpec):
         def build_adapter(self, config, hidden_dim, num_layers):
-            return _NegativeGate(hidden_dim)
+            return _NonFiniteGate(hidden_dim)
 
-    with pytest.raises(AssertionError, match="context gate must be >= 0, got -0.5"):
-        check_modality(NegativeGate())
+    with pytest.raises(AssertionError, match="context gate must be finite, got nan"):
+        check_modality(NonFiniteGate())
 
     class TensorEncoder(constant_plugin.TagSpec):
         def build_encoder(self, config, hidden_dim):

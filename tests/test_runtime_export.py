@@ -64,7 +64,9 @@ def exported(cli_export):
 def test_cli_export_writes_a_verified_file_with_metadata(run_dir, cli_export):
     out, report = cli_export
     assert report["path"] == str(out) and out.is_file() and report["size_bytes"] == out.stat().st_size
-    assert report["inputs"] == ["x_t", "t", "keys", "values", "bias", "last_history_frame", "film"]
+    assert report["inputs"] == [
+        "x_t", "t", "keys", "values", "bias", "last_history_frame", "film", "gated_keys", "gated_values", "gated_bias"
+    ]  # the tag plugin's tokens are gated (0.05): they get the gated cross-attention inputs
     assert report["outputs"] == ["x0_hat", "block_residual"] and report["max_abs_diff_vs_torch"] < 1e-4
 
     session = OnnxDenoiser(out)
@@ -156,3 +158,27 @@ def test_cli_export_errors_are_one_line(tmp_path, capsys):
     code = main(["export", "onnx", "--model", str(tmp_path / "nothing"), "--out", str(tmp_path / "x.onnx")])
     captured = capsys.readouterr()
     assert code == 2 and "no such checkpoint directory" in captured.err and "Traceback" not in captured.err
+
+
+def test_gated_context_exports_and_matches_pytorch(tmp_path):
+    """Vision's gated cross-attention reaches the ONNX graph as its own inputs; plans with and without it match."""
+    from omg_core.plugins import get_modality
+
+    torch.manual_seed(3)
+    model = OMGDenoiser("tiny", ["vision"]).eval()
+    spec = get_modality("vision")
+    config = model.modality_configs["vision"]
+    path = tmp_path / "vision.onnx"
+    report = export_onnx(model, path)
+    assert report.inputs[-3:] == ["gated_keys", "gated_values", "gated_bias"] and report.max_abs_diff < 1e-4
+    g = torch.Generator().manual_seed(1)
+    vision = spec.preprocess(spec.example_input(config, 60, 30.0), config, horizon=60, fps=30.0)
+    history = Condition(torch.randn(1, 10, 125, generator=g), torch.ones(1, dtype=torch.bool))
+    x_T = torch.randn(1, 60, 125, generator=g)
+    for conditions, guidance in (
+        ({HISTORY_KEY: history, "vision": vision}, Guidance.global_scale(2.5)),  # null branch: all vision masked
+        ({HISTORY_KEY: history}, Guidance.none()),  # no vision in the plan: zero-filled gated inputs
+    ):
+        reference = GuidedSampler(model).sample(conditions, guidance=guidance, num_inference_steps=STEPS, x_T=x_T)
+        result = GuidedSampler(model, onnx=path).sample(conditions, guidance=guidance, num_inference_steps=STEPS, x_T=x_T)
+        torch.testing.assert_close(result.x0, reference.x0, atol=1e-4, rtol=0)

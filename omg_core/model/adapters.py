@@ -6,8 +6,8 @@
   backbone applies as the exact identity: adding a modality leaves a trained model's
   output bit-identical until the adapter has trained.
 - :class:`ContextProjector` maps a context modality's encoder output [B,N,Din] to
-  :class:`~omg_core.model.conditioning.ContextTokens` of the backbone's width, with an
-  optional learnable non-negative gate on their attention weight.
+  :class:`~omg_core.model.conditioning.ContextTokens` of the backbone's width, optionally
+  with a learnable gate: the tokens then get their own gated cross-attention.
 """
 
 from __future__ import annotations
@@ -149,32 +149,27 @@ class ContextProjector(nn.Module):
     """Encoder output [B,N,in_dim] -> ContextTokens [B,N,hidden_dim] for cross-attention.
 
     Linear to the backbone width, then optionally LayerNorm (so tokens of any encoder enter
-    at a comparable scale). With ``gate_init`` set, a learnable gate = exp(log_gate) > 0
-    scales the tokens' unnormalized attention weights; parametrizing its log keeps it
-    non-negative and makes the backbone's log(gate) bias exactly the learned parameter.
-    The paper uses gate_init = 0.05 for vision; ``None`` means no gate (weight 1, fixed).
+    at a comparable scale). With ``gate_init`` set, the tokens carry a learnable scalar gate
+    (an ``nn.Parameter`` starting at ``gate_init``): the backbone then attends to them in a
+    separate cross-attention whose output the gate scales (see
+    :class:`~omg_core.model.conditioning.ContextTokens`). The paper uses gate_init = 0.05 for
+    vision, "so that visual conditioning is active from the start of finetuning"; ``None``
+    means no gate (the tokens join the shared cross-attention).
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, gate_init: float | None = None, *, norm: bool = False) -> None:
         super().__init__()
         _check_positive("ContextProjector.in_dim", in_dim)
         _check_positive("ContextProjector.hidden_dim", hidden_dim)
-        if gate_init is not None and not (math.isfinite(gate_init) and gate_init > 0):
-            raise ConfigError(
-                f"ContextProjector.gate_init: expected a finite value > 0 (or None for no gate), got {gate_init!r}"
-            )
+        if gate_init is not None and not math.isfinite(gate_init):
+            raise ConfigError(f"ContextProjector.gate_init: expected a finite value (or None for no gate), got {gate_init!r}")
         self.in_dim = in_dim
         self.hidden_dim = hidden_dim
         self.proj = nn.Linear(in_dim, hidden_dim)
         nn.init.xavier_uniform_(self.proj.weight)
         nn.init.zeros_(self.proj.bias)
         self.norm = nn.LayerNorm(hidden_dim) if norm else None
-        self.log_gate = None if gate_init is None else nn.Parameter(torch.tensor(math.log(gate_init)))
-
-    @property
-    def gate(self) -> Tensor | None:
-        """The current gate (a scalar tensor > 0), or None without a gate."""
-        return None if self.log_gate is None else self.log_gate.exp()
+        self.gate = None if gate_init is None else nn.Parameter(torch.tensor(float(gate_init)))
 
     def forward(self, features: Tensor, mask: Tensor) -> ContextTokens:
         """features [B,N,in_dim], mask [B,N] or [B] bool -> ContextTokens(tokens [B,N,D], mask [B,N], gate)."""

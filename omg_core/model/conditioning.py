@@ -2,8 +2,10 @@
 
 A modality is either
 
-- **context**: it yields :class:`ContextTokens` that are appended to the
-  history tokens for cross-attention in every block; or
+- **context**: it yields :class:`ContextTokens` that every block attends to:
+  appended to the history tokens in the block's cross-attention, or — with a
+  ``gate`` — in a separate *gated cross-attention* of their own whose output
+  is scaled by the gate (the paper's visual cross-attention); or
 - **frame**: it yields per-frame features that its adapter turns into a
   :class:`FrameModulation` (per-layer FiLM or AdaLN parameters) aligned with
   the H future frames.
@@ -108,10 +110,15 @@ class ContextTokens:
 
     tokens: [B,N,D] in the backbone's hidden size D.
     mask:   [B,N] bool, True = attend to this token.
-    gate:   optional scalar tensor >= 0 that scales these tokens' unnormalized
-        attention weights (implemented as a log(gate) bias on their logits),
-        so gate = 0 removes them exactly and a small gate (e.g. 0.05 for
-        vision) eases a new modality in.
+    gate:   None: the tokens join the history (and every other ungated modality's)
+        tokens in each block's cross-attention, one softmax over all of them.
+        A scalar tensor g: they get a *separate* cross-attention in every block
+        (their own softmax, the block's query / key / value / output
+        projections), whose output is scaled by g and added to the block's
+        cross-attention output. The rest of the context is untouched, so g = 0
+        is exactly the model without these tokens and a small learnable g
+        (0.05 for vision, the paper's) eases the modality in. Several gated
+        modalities share that attention, each token's value scaled by its gate.
     """
 
     tokens: Tensor

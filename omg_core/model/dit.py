@@ -4,10 +4,11 @@ Data flow for one call (B samples, H future frames, L history frames, D hidden):
 
     x_t [B,H,F] ++ time_embedding(t) [B,H,E]  --input_proj-->  h [B,H,D]          (embed_input)
     history [B,L,F] --history encoder--> history tokens [B,L,D]                      (encode_context)
-    context = history tokens ++ every ContextTokens (cross-attention keys/values)
+    context = history tokens ++ every ungated ContextTokens (cross-attention keys/values)
+    gated   = every gated ContextTokens (their own cross-attention, values scaled by their gate)
     per block (block_order "self_cross"; "cross_self" swaps the two attentions):     (run_blocks)
         [FiLM(h)]  ->  h += SelfAttn_RoPE(AdaLN(norm(h)))·(1+gate)
-                   ->  h += CrossAttn(norm(h), context)
+                   ->  h += CrossAttn(norm(h), context) [+ gate·CrossAttn(norm(h), gated), one out_proj]
                    ->  h += MLP([FiLM_tanh] AdaLN(norm(h)))·(1+gate)
     x0_hat = output_proj(final_norm(h))            [+ last history frame if x0_residual]   (output_head)
 
@@ -65,12 +66,14 @@ def _is_tracing() -> bool:
 class ContextCache:
     """Everything the denoising steps need from the history and the context conditions.
 
-    tokens: [B,N,D] history tokens first (N starts with L), then each ContextTokens' tokens.
+    tokens: [B,N,D] history tokens first (N starts with L), then each ungated ContextTokens' tokens.
     mask:   [B,N] bool, True = attended (a row without any valid token attends to its first one).
-    bias:   [B,1,1,N] float attention bias: 0 for valid tokens, -inf for masked ones,
-            plus log(gate) for gated tokens (gate 0 -> -inf: excluded exactly).
+    bias:   [B,1,1,N] float attention bias: 0 for valid tokens, -inf for masked ones.
     kv:     per layer, the cross-attention (key, value), each [B,heads,N,head_dim].
     last_history_frame: [B,1,F], the anchor frame used by ``x0_residual="last_history"``.
+    gated_kv: per layer, (key, gate-scaled value) [B,heads,Ng,head_dim] of the gated tokens, or None.
+    gated_bias: [B,1,1,Ng] their attention bias (a row without a valid gated token attends to one
+            zero-valued token: exactly no contribution), or None.
     """
 
     tokens: Tensor
@@ -78,6 +81,8 @@ class ContextCache:
     bias: Tensor
     kv: tuple[tuple[Tensor, Tensor], ...]
     last_history_frame: Tensor
+    gated_kv: tuple[tuple[Tensor, Tensor], ...] | None = None
+    gated_bias: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -99,6 +104,9 @@ class StepContext:
     rope_cos/sin:  [H,head_dim] rotary tables of the H future frames.
     last_history_frame: [B,1,F] the anchor frame (used by ``x0_residual="last_history"``).
     frame_valid:   [B,H] bool, False on padded frames (they are neither attended nor kept), or None.
+    gated_keys / gated_values: per layer [B,heads,Ng,head_dim] of the gated context (values scaled
+                   by their gates), or None without gated modalities.
+    gated_bias:    [B,1,1,Ng] their attention bias, or None.
     """
 
     keys: tuple[Tensor, ...]
@@ -110,6 +118,9 @@ class StepContext:
     rope_sin: Tensor
     last_history_frame: Tensor
     frame_valid: Tensor | None = None
+    gated_keys: tuple[Tensor, ...] | None = None
+    gated_values: tuple[Tensor, ...] | None = None
+    gated_bias: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -139,6 +150,9 @@ class StepContext:
             rope_sin=self.rope_sin.to(dtype),
             last_history_frame=self.last_history_frame.to(dtype),
             frame_valid=self.frame_valid,
+            gated_keys=None if self.gated_keys is None else tuple(key.to(dtype) for key in self.gated_keys),
+            gated_values=None if self.gated_values is None else tuple(value.to(dtype) for value in self.gated_values),
+            gated_bias=cast(self.gated_bias),
         )
 
     def frame_tensors(self, dtype: torch.dtype) -> tuple[Tensor | None, Tensor | None]:
@@ -206,12 +220,17 @@ class MotionDiTBlock(nn.Module):
         adaln: Tensor | None = None,
         self_bias: Tensor | None = None,
         frame_keep: Tensor | None = None,
+        gated_key: Tensor | None = None,
+        gated_value: Tensor | None = None,
+        gated_bias: Tensor | None = None,
     ) -> Tensor:
         """h [B,H,D]; film [B,H,2D] (scale, shift) and adaln [B,H,6D], already masked and summed.
 
         self_bias [B,1,1,H] masks padded key frames of the self-attention; frame_keep [B,H,1] zeroes
-        padded frames at the block's end (both None without padding).
+        padded frames at the block's end (both None without padding). gated_key / gated_value
+        [B,heads,Ng,hd] and gated_bias [B,1,1,Ng]: the gated context's own cross-attention (or None).
         """
+        gated = (gated_key, gated_value, gated_bias)
         if film is not None and not self.film_before_mlp:
             film_scale, film_shift = film.chunk(2, dim=-1)
             h = h * (1 + film_scale) + film_shift
@@ -219,7 +238,7 @@ class MotionDiTBlock(nn.Module):
             shift_attn, scale_attn, gate_attn, shift_mlp, scale_mlp, gate_mlp = adaln.chunk(6, dim=-1)
 
         if self.cross_first:
-            h = h + self.residual_dropout(self.cross_attn(self.norm_cross(h), key, value, bias))
+            h = h + self.residual_dropout(self.cross_attn(self.norm_cross(h), key, value, bias, *gated))
         x = self.norm_self(h)
         if adaln is not None:
             x = x * (1 + scale_attn) + shift_attn
@@ -228,7 +247,7 @@ class MotionDiTBlock(nn.Module):
             attn_out = attn_out * (1 + gate_attn)
         h = h + self.residual_dropout(attn_out)
         if not self.cross_first:
-            h = h + self.residual_dropout(self.cross_attn(self.norm_cross(h), key, value, bias))
+            h = h + self.residual_dropout(self.cross_attn(self.norm_cross(h), key, value, bias, *gated))
 
         x = self.norm_mlp(h)
         if adaln is not None:
@@ -245,7 +264,8 @@ class MotionDiTBlock(nn.Module):
         return h
 
 
-# blocks(h, rope_cos, rope_sin, keys, values, bias, film, adaln, self_bias, frame_keep) -> h after every block
+# blocks(h, rope_cos, rope_sin, keys, values, bias, film, adaln, self_bias, frame_keep,
+#        gated_keys, gated_values, gated_bias) -> h after every block
 BlocksFn = Callable[..., Tensor]
 
 
@@ -400,6 +420,7 @@ class MotionDiT(nn.Module):
             raise ModelInputError("encode_context: without history or context tokens, give batch_size")
         dtype = token_parts[0].dtype if token_parts else param.dtype
         device = token_parts[0].device if token_parts else param.device
+        gated: list[tuple[int, ContextTokens]] = []
         for index, item in enumerate(context):
             if not isinstance(item, ContextTokens):
                 raise ModelInputError(f"context[{index}]: expected ContextTokens, got {type(item).__name__}")
@@ -408,17 +429,14 @@ class MotionDiT(nn.Module):
                     f"context[{index}].tokens: expected [{batch},N,{cfg.hidden_dim}] (batch of the history, "
                     f"hidden_dim of the model), got {_shape(item.tokens)}"
                 )
-            if item.gate is None:
-                token_bias = torch.zeros((), dtype=dtype, device=device)
-            else:
-                gate = item.gate.to(dtype=dtype, device=device)
-                if not _is_tracing() and not bool(torch.isfinite(gate) & (gate >= 0)):
-                    raise ModelInputError(f"context[{index}].gate: expected a finite value >= 0, got {gate.item()}")
-                token_bias = torch.log(gate)  # gate 0 -> -inf: these tokens get exactly zero weight
+            if item.gate is not None:
+                gated.append((index, item))
+                continue
             mask = item.mask.to(device)
             token_parts.append(item.tokens.to(dtype=dtype, device=device))
             mask_parts.append(mask)
-            bias_parts.append(torch.where(mask, token_bias, float("-inf")).to(dtype))  # [B,N_i]
+            bias_parts.append(torch.where(mask, 0.0, float("-inf")).to(dtype))  # [B,N_i]
+        context = [item for item in context if item.gate is None]
         if history is None and not context:
             tokens = torch.zeros(batch, 1, cfg.hidden_dim, dtype=dtype, device=device)
             mask = torch.ones(batch, 1, dtype=torch.bool, device=device)
@@ -440,7 +458,49 @@ class MotionDiT(nn.Module):
             last = history[:, -1:, :]
         else:
             last = torch.zeros(batch, 1, cfg.feature_dim, dtype=dtype, device=device)
-        return ContextCache(tokens=tokens, mask=mask, bias=bias[:, None, None, :], kv=kv, last_history_frame=last)
+        gated_kv, gated_bias = self._gated_context(gated, batch, dtype, device)
+        return ContextCache(
+            tokens=tokens,
+            mask=mask,
+            bias=bias[:, None, None, :],
+            kv=kv,
+            last_history_frame=last,
+            gated_kv=gated_kv,
+            gated_bias=gated_bias,
+        )
+
+    def _gated_context(
+        self, gated: Sequence[tuple[int, ContextTokens]], batch: int, dtype: torch.dtype, device: torch.device
+    ) -> tuple[tuple[tuple[Tensor, Tensor], ...] | None, Tensor | None]:
+        """Per layer (key, gate-scaled value) [B,h,Ng,hd] and the bias [B,1,1,Ng] of the gated tokens, or Nones.
+
+        Masked tokens get bias -inf and value 0; a row without a valid gated token attends to its first
+        token only, whose value is 0, so it receives exactly nothing from the gated attention.
+        """
+        if not gated:
+            return None, None
+        tokens, masks, scales = [], [], []
+        for index, item in gated:
+            gate = item.gate.to(dtype=dtype, device=device)
+            if not _is_tracing() and not bool(torch.isfinite(gate)):
+                raise ModelInputError(f"context[{index}].gate: expected a finite value, got {gate.item()}")
+            mask = item.mask.to(device)
+            tokens.append(torch.where(mask[..., None], item.tokens.to(dtype=dtype, device=device), 0.0))
+            masks.append(mask)
+            scales.append(torch.where(mask, gate, torch.zeros((), dtype=dtype, device=device)))  # [B,N_i]
+        joined = torch.cat(tokens, dim=1)  # [B,Ng,D]
+        mask = torch.cat(masks, dim=1)  # [B,Ng]
+        scale = torch.cat(scales, dim=1)[:, None, :, None]  # [B,Ng] -> [B,1,Ng,1]
+        lonely = ~mask.any(dim=1)  # [B]
+        first = torch.zeros_like(mask)
+        first[:, 0] = True
+        attended = mask | (lonely[:, None] & first)
+        bias = torch.where(attended, 0.0, float("-inf")).to(dtype)[:, None, None, :]  # [B,Ng] -> [B,1,1,Ng]
+        kv = []
+        for block in self.blocks:
+            key, value = block.cross_attn.project_kv(joined)  # 2 x [B,h,Ng,hd]
+            kv.append((key, value * scale))
+        return tuple(kv), bias
 
     def step_context(
         self,
@@ -481,6 +541,9 @@ class MotionDiT(nn.Module):
             rope_sin=rope_sin,
             last_history_frame=cache.last_history_frame,
             frame_valid=frame_valid,
+            gated_keys=None if cache.gated_kv is None else tuple(key for key, _ in cache.gated_kv),
+            gated_values=None if cache.gated_kv is None else tuple(value for _, value in cache.gated_kv),
+            gated_bias=cache.gated_bias,
         )
 
     # ------------------------------------------------------------------ the stages of one step
@@ -514,8 +577,12 @@ class MotionDiT(nn.Module):
         adaln: Tensor | None = None,
         self_bias: Tensor | None = None,
         frame_keep: Tensor | None = None,
+        gated_keys: Sequence[Tensor] | None = None,
+        gated_values: Sequence[Tensor] | None = None,
+        gated_bias: Tensor | None = None,
     ) -> Tensor:
         """The block stack on h [B,H,D] (what the DiT cache skips, ``compile`` compiles and ONNX exports)."""
+        gated = gated_keys is not None and gated_values is not None and gated_bias is not None
         for layer, block in enumerate(self.blocks):
             h = block(
                 h,
@@ -528,6 +595,9 @@ class MotionDiT(nn.Module):
                 None if adaln is None else adaln[:, layer],
                 self_bias,
                 frame_keep,
+                gated_keys[layer] if gated else None,
+                gated_values[layer] if gated else None,
+                gated_bias if gated else None,
             )
         return h
 
@@ -578,6 +648,9 @@ class MotionDiT(nn.Module):
             context.adaln,
             self_bias,
             frame_keep,
+            context.gated_keys,
+            context.gated_values,
+            context.gated_bias,
         )
         if block_cache is not None:
             block_cache.store(h, h_out)

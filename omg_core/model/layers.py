@@ -214,17 +214,34 @@ class CrossAttention(nn.Module):
             k = _unit_length(k)
         return k, v
 
-    def forward(self, x: Tensor, key: Tensor, value: Tensor, bias: Tensor) -> Tensor:
-        """x [B,T,D] attends to key/value [B,h,N,hd]; bias [B,1,1,N] is added to the logits."""
+    def forward(
+        self,
+        x: Tensor,
+        key: Tensor,
+        value: Tensor,
+        bias: Tensor,
+        gated_key: Tensor | None = None,
+        gated_value: Tensor | None = None,
+        gated_bias: Tensor | None = None,
+    ) -> Tensor:
+        """x [B,T,D] attends to key/value [B,h,N,hd]; bias [B,1,1,N] is added to the logits.
+
+        gated_key / gated_value [B,h,Ng,hd] (values already scaled by their gates) and gated_bias
+        [B,1,1,Ng]: a second, separate attention of the same queries over gated tokens, added before
+        the output projection (None: none).
+        """
         batch, frames, dim = x.shape
         q = self.q_proj(x).view(batch, frames, self.num_heads, self.head_dim).transpose(1, 2)  # [B,T,D] -> [B,h,T,hd]
         if self.q_norm is not None:
             q = self.q_norm(q)
         elif self.qk_norm == "l2":
             q = _unit_length(q)
-        out = F.scaled_dot_product_attention(
-            q, key, value, attn_mask=bias.to(q.dtype), dropout_p=self.dropout if self.training else 0.0
-        )
+        dropout = self.dropout if self.training else 0.0
+        out = F.scaled_dot_product_attention(q, key, value, attn_mask=bias.to(q.dtype), dropout_p=dropout)
+        if gated_key is not None and gated_value is not None and gated_bias is not None:
+            out = out + F.scaled_dot_product_attention(
+                q, gated_key, gated_value, attn_mask=gated_bias.to(q.dtype), dropout_p=dropout
+            )
         out = out.transpose(1, 2).reshape(batch, frames, dim)  # [B,h,T,hd] -> [B,T,D]
         return self.out_proj(out)
 

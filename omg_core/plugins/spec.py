@@ -306,7 +306,7 @@ class ModalitySpec(ABC):
         built, so a new modality leaves the backbone's output unchanged.
         Context modalities: a projector (e.g. ``ContextProjector``) mapping
         tokens ``[B,N,De]`` and mask ``[B,N]`` to :class:`ContextTokens` of
-        width ``hidden_dim``, with an optional gate >= 0.
+        width ``hidden_dim``, with an optional learnable gate (the tokens then get their own gated cross-attention).
         """
 
     @abstractmethod

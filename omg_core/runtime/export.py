@@ -7,14 +7,16 @@ PyTorch, and their result enters the graph as plain tensors::
 
     inputs   x_t [B,H,F] float32, t [B] int64,
              keys / values [layers,B,heads,N,head_dim] float32 (cross-attention K/V per layer),
-             bias [B,1,1,N] float32 (0 / -inf / log gate per context token),
+             bias [B,1,1,N] float32 (0 / -inf per context token),
              last_history_frame [B,1,F] float32,
              film [B,layers,H,2D] float32     (only if the model has FiLM modalities),
-             adaln [B,layers,H,6D] float32    (only if the model has AdaLN modalities)
+             adaln [B,layers,H,6D] float32    (only if the model has AdaLN modalities),
+             gated_keys / gated_values [layers,B,heads,Ng,head_dim] float32, gated_bias [B,1,1,Ng]
+                                              (only if the model has gated context modalities, e.g. vision)
     outputs  x0_hat [B,H,F] float32,
              block_residual [B,H,D] float32 (what the block stack added: the DiT cache reuses it)
 
-``B`` (the CFG-batched batch) and ``N`` (context tokens) are dynamic; ``H`` is
+``B`` (the CFG-batched batch), ``N`` and ``Ng`` (context tokens) are dynamic; ``H`` is
 the model's horizon. The graph traces the backbone's own step stages
 (:meth:`~omg_core.model.dit.MotionDiT.embed_input`, ``run_blocks``, ``output_head``), the same code
 the PyTorch sampler runs. The file carries metadata (``omg.*`` keys): format,
@@ -75,6 +77,7 @@ OUTPUT_NAME = "x0_hat"
 RESIDUAL_NAME = "block_residual"
 OUTPUT_NAMES = (OUTPUT_NAME, RESIDUAL_NAME)
 _BASE_INPUTS = ("x_t", "t", "keys", "values", "bias", "last_history_frame")
+_OPTIONAL_INPUTS = ("film", "adaln", "gated_keys", "gated_values", "gated_bias")
 _INSTALL_HINT = 'install the ONNX extra: pip install "omg[onnx]" (onnx, onnxruntime, onnxscript)'
 
 
@@ -115,6 +118,9 @@ class DenoiseGraph(nn.Module):
         last_history_frame: Tensor,
         film: Tensor | None = None,
         adaln: Tensor | None = None,
+        gated_keys: Tensor | None = None,
+        gated_values: Tensor | None = None,
+        gated_bias: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         backbone = self.backbone
         rope_cos, rope_sin = backbone.rope.cos_sin(backbone.config.horizon, device=x_t.device, dtype=x_t.dtype)
@@ -129,12 +135,33 @@ class DenoiseGraph(nn.Module):
             last_history_frame=last_history_frame,
         )
         h = backbone.embed_input(x_t, t)
-        h_out = backbone.run_blocks(h, rope_cos, rope_sin, prepared.keys, prepared.values, bias, film, adaln)
+        gated = gated_keys is not None and gated_values is not None and gated_bias is not None
+        h_out = backbone.run_blocks(
+            h,
+            rope_cos,
+            rope_sin,
+            prepared.keys,
+            prepared.values,
+            bias,
+            film,
+            adaln,
+            None,
+            None,
+            tuple(gated_keys.unbind(0)) if gated else None,  # [layers,B,h,Ng,hd] -> layers x [B,h,Ng,hd]
+            tuple(gated_values.unbind(0)) if gated else None,
+            gated_bias if gated else None,
+        )
         return backbone.output_head(h_out, last_history_frame), h_out - h
 
 
 def modulation_kinds(model: OMGDenoiser) -> tuple[bool, bool]:
     """(has FiLM, has AdaLN): which modulation inputs the model's frame modalities produce."""
+    has_film, has_adaln, _ = condition_inputs(model)
+    return has_film, has_adaln
+
+
+def condition_inputs(model: OMGDenoiser) -> tuple[bool, bool, bool]:
+    """(has FiLM, has AdaLN, has gated context): which optional inputs the model's modalities produce."""
     from omg_core.runtime.acceleration import GuidedSampler
 
     cfg = model.config
@@ -144,7 +171,7 @@ def modulation_kinds(model: OMGDenoiser) -> tuple[bool, bool]:
     conditions.update(model.null_conditions(1))
     device = next(model.parameters()).device
     prepared = GuidedSampler(model).prepare({k: v.to(device) for k, v in conditions.items()})
-    return prepared.film is not None, prepared.adaln is not None
+    return prepared.film is not None, prepared.adaln is not None, prepared.gated_keys is not None
 
 
 @contextlib.contextmanager
@@ -170,6 +197,10 @@ def _prepared_inputs(prepared: PreparedContext) -> dict[str, Tensor]:
         inputs["film"] = prepared.film
     if prepared.adaln is not None:
         inputs["adaln"] = prepared.adaln
+    if prepared.gated_keys is not None and prepared.gated_values is not None and prepared.gated_bias is not None:
+        inputs["gated_keys"] = torch.stack(prepared.gated_keys)  # layers x [B,h,Ng,hd] -> [layers,B,h,Ng,hd]
+        inputs["gated_values"] = torch.stack(prepared.gated_values)
+        inputs["gated_bias"] = prepared.gated_bias
     return inputs
 
 
@@ -288,8 +319,9 @@ def export_onnx(
             "(load it in fp32: the ONNX graph is fp32, precision is the runtime's choice)"
         )
     device = next(backbone.parameters()).device
-    has_film, has_adaln = modulation_kinds(model)
+    has_film, has_adaln, has_gated = condition_inputs(model)
     batch, tokens = 2, cfg.history_len + max(int(example_tokens), 1)
+    gated_tokens = max(int(example_tokens), 1) + 1
     generator = torch.Generator().manual_seed(0)
     heads, head_dim, layers, dim = cfg.num_heads, cfg.head_dim, cfg.num_layers, cfg.hidden_dim
     example: dict[str, Tensor | None] = {
@@ -302,12 +334,19 @@ def export_onnx(
         "film": 0.1 * torch.randn(batch, layers, cfg.horizon, 2 * dim, generator=generator) if has_film else None,
         "adaln": 0.1 * torch.randn(batch, layers, cfg.horizon, 6 * dim, generator=generator) if has_adaln else None,
     }
+    if has_gated:
+        gated_shape = (layers, batch, heads, gated_tokens, head_dim)
+        example["gated_keys"] = torch.randn(gated_shape, generator=generator)
+        example["gated_values"] = 0.05 * torch.randn(gated_shape, generator=generator)
+        example["gated_bias"] = torch.zeros(batch, 1, 1, gated_tokens)
+        example["gated_bias"][0, ..., -2:] = float("-inf")
     example["bias"][1, ..., -3:] = float("-inf")  # a masked token in the example, as real batches have
     example = {k: None if v is None else v.to(device) for k, v in example.items()}
-    input_names = [*_BASE_INPUTS] + [name for name in ("film", "adaln") if example[name] is not None]
+    input_names = [*_BASE_INPUTS] + [name for name in _OPTIONAL_INPUTS if example.get(name) is not None]
 
     batch_dim = torch.export.Dim("batch", min=1, max=65536)
     token_dim = torch.export.Dim("tokens", min=1, max=65536)
+    gated_dim = torch.export.Dim("gated_tokens", min=1, max=65536)
     axes = {
         "x_t": {0: batch_dim},
         "t": {0: batch_dim},
@@ -317,6 +356,9 @@ def export_onnx(
         "last_history_frame": {0: batch_dim},
         "film": {0: batch_dim},
         "adaln": {0: batch_dim},
+        "gated_keys": {1: batch_dim, 3: gated_dim},
+        "gated_values": {1: batch_dim, 3: gated_dim},
+        "gated_bias": {0: batch_dim, 3: gated_dim},
     }
     was_training = backbone.training
     graph = DenoiseGraph(backbone).eval()  # no dropout in the graph; the model's mode is restored below
@@ -464,8 +506,9 @@ class OnnxDenoiser:
             raise ExportError(
                 f"{self.path}: exported for backbone {self.config.model_dump()}, the model has {model.config.model_dump()}"
             )
-        has_film, has_adaln = modulation_kinds(model)
-        expected = [*_BASE_INPUTS] + [name for name, on in (("film", has_film), ("adaln", has_adaln)) if on]
+        has_film, has_adaln, has_gated = condition_inputs(model)
+        flags = {"film": has_film, "adaln": has_adaln, **dict.fromkeys(("gated_keys", "gated_values", "gated_bias"), has_gated)}
+        expected = [*_BASE_INPUTS] + [name for name in _OPTIONAL_INPUTS if flags[name]]
         if expected != self.input_names:
             raise ExportError(
                 f"{self.path}: exported with inputs {self.input_names}, but this model's modalities need {expected}"
@@ -514,6 +557,15 @@ class OnnxDenoiser:
                 tensors[name] = torch.zeros(shape, dtype=torch.float32)
             if name in tensors and name not in self.input_names:
                 raise ExportError(f"{self.path}: the prepared context has {name!r}, the graph takes none")
+        if "gated_keys" in self.input_names and "gated_keys" not in tensors:
+            # No gated modality in this plan: one zero-valued token attended by every row adds exactly nothing.
+            cfg = self.config
+            shape = (cfg.num_layers, x_t.shape[0], cfg.num_heads, 1, cfg.head_dim)
+            tensors["gated_keys"] = torch.zeros(shape, dtype=torch.float32)
+            tensors["gated_values"] = torch.zeros(shape, dtype=torch.float32)
+            tensors["gated_bias"] = torch.zeros(x_t.shape[0], 1, 1, 1, dtype=torch.float32)
+        elif "gated_keys" in tensors and "gated_keys" not in self.input_names:
+            raise ExportError(f"{self.path}: the prepared context has a gated context, the graph takes none")
         feeds = {}
         for name in self.input_names:
             dtype = torch.int64 if name == "t" else torch.float32

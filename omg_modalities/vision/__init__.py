@@ -3,8 +3,8 @@
 Registered through the ``omg`` entry point group like any third-party plugin
 (``vision = "omg_modalities.vision"``). Context interface: 64×64 RGB is cut into
 8×8 patches (64 tokens) plus one command token (yellow / blue / red), encoded by a
-small transformer and appended to the cross-attention context through a gated
-ContextProjector (gate 0.05 at init).
+small transformer and attended by every block in a separate visual cross-attention
+whose output is scaled by a learnable gate (0.05 at init, the paper's).
 
 The MuJoCo side — the target-square scene around the G1 and the torso-mounted
 camera — lives in :mod:`omg_modalities.vision.scene` and

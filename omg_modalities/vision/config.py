@@ -23,8 +23,9 @@ class VisionConfig(ModalityConfig):
     An image ``[3, image_size, image_size]`` is cut into ``(image_size / patch_size)²``
     patches of ``3·patch_size²`` values; each becomes one token (linear patch embedding +
     learned position), the command one more; ``depth`` pre-norm transformer blocks mix
-    them, and a gated ContextProjector (gate 0.05 at init, the paper's value) maps them to
-    the backbone width.
+    them, and a gated ContextProjector maps them to the backbone width: every block attends
+    to them in a separate visual cross-attention whose output is scaled by a learnable gate
+    (0.05 at init, the paper's value: visual conditioning is active from the first step).
     """
 
     kind: Literal["vision"] = "vision"
@@ -43,7 +44,7 @@ class VisionConfig(ModalityConfig):
         DEFAULT_COMMANDS, min_length=1, description="The categorical target commands, one learned embedding each."
     )
     gate_init: float = Field(
-        0.05, gt=0.0, le=1.0, description="Initial attention gate of the vision tokens (paper: 0.05)."
+        0.05, gt=0.0, le=1.0, description="Initial gate of the visual cross-attention's output (paper: 0.05)."
     )
     resize: bool = Field(
         False,

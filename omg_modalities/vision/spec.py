@@ -35,13 +35,14 @@ def example_image(size: int) -> np.ndarray:
 
 
 class VisionSpec(ModalitySpec):
-    """Egocentric RGB frame + categorical target command, appended to the cross-attention context.
+    """Egocentric RGB frame + categorical target command, attended through a gated visual cross-attention.
 
     Raw input: :class:`~omg_modalities.vision.preprocess.VisionInput` ``(image, command)``
     (or a pair / ``{"image", "command"}`` mapping), the image an (S, S, 3) uint8 / [0, 1]
     float array or an image file. Condition: ``value`` [B,3,S,S] float in [0, 1], ``mask``
     [B], ``extra["command"]`` [B] ids. Encoder: :class:`PatchEncoder` -> [B,P+1,embed_dim];
-    adapter: ContextProjector with a learnable gate starting at ``gate_init`` (0.05).
+    adapter: ContextProjector with a learnable gate starting at ``gate_init`` (0.05): the backbone
+    gives the tokens their own cross-attention in every block, its output scaled by the gate.
     """
 
     name = "vision"
