@@ -260,3 +260,77 @@ def _print_summary(summary: dict[str, Any]) -> None:
             style="yellow" if issue["severity"] == "warning" else None,
         )
     console.print(table)
+
+
+def _at_origin(qpos: np.ndarray) -> np.ndarray:
+    """qpos (T, 36) moved so that frame 0's root stands over the origin, heading +x (height kept)."""
+    import torch
+
+    from omg_core.motion.rotations import quat_conjugate, quat_heading, quat_mul, quat_rotate
+
+    q = torch.as_tensor(qpos, dtype=torch.float64).clone()
+    heading_inverse = quat_conjugate(quat_heading(q[0, 3:7]))  # (4,)
+    offset = q[0, :3].clone()
+    offset[2] = 0.0
+    q[:, :3] = quat_rotate(heading_inverse.expand(q.shape[0], 4), q[:, :3] - offset)
+    q[:, 3:7] = quat_mul(heading_inverse.expand(q.shape[0], 4), q[:, 3:7])
+    return q.numpy()
+
+
+@motion_app.command("devices")
+def devices(
+    file: Annotated[Path, typer.Argument(help="Motion file (g1-moves CSV, qpos36 .npz, MOTION.npz).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Pico recording .npz to write (keypoints (T, 3, 7), fps).")],
+    start: Annotated[float, typer.Option("--start", min=0.0, help="Seconds into the motion to start at.")] = 0.0,
+    seconds: Annotated[
+        float | None, typer.Option("--seconds", min=1e-3, help="Seconds to write (default: to the end).")
+    ] = None,
+    world: Annotated[
+        bool,
+        typer.Option(
+            "--world/--at-origin",
+            help="Keep the file's world frame, or (default) move the motion so that its first written frame stands "
+            "at the origin facing +x, where `omg generate` starts without --history.",
+        ),
+    ] = False,
+    robot: RobotOption = None,
+    json_output: JsonOption = False,
+) -> None:
+    """The headset and controller poses a G1 performing this motion would have, as a Pico recording.
+
+    The devices are G1 *proxies* (omg_core.eval.proxy_devices: headset on the head, controllers at the
+    palms), at 30 FPS, in the format `omg generate --pico` and `load_pico_keypoints` read.
+    """
+    from omg_core.errors import ConfigError
+    from omg_core.eval.proxy_devices import proxy_device_poses
+    from omg_core.fileio import atomic_path, check_output_file
+    from omg_core.motion.g1 import G1
+    from omg_core.motion.io import load_motion
+
+    check_output_file(out, what="--out", suffixes=(".npz",))
+    motion = load_motion(file)  # 30 FPS
+    first = int(round(start * motion.fps))
+    last = motion.num_frames if seconds is None else min(motion.num_frames, first + int(round(seconds * motion.fps)))
+    if last - first < 2:
+        raise ConfigError(
+            f"{file}: {motion.num_frames} frames at {motion.fps:g} fps; --start {start:g} s leaves "
+            f"{max(0, last - first)} frame(s), at least 2 are needed"
+        )
+    qpos = motion.qpos[first:last].astype(np.float64)
+    if not world:
+        qpos = _at_origin(qpos)
+    keypoints = proxy_device_poses(qpos, G1.load(robot)).astype(np.float32)  # (T, 3, 7)
+    with atomic_path(out) as staging:
+        with open(staging, "wb") as handle:
+            np.savez(handle, keypoints=keypoints, fps=np.float64(motion.fps))
+    summary = {
+        "out": str(out),
+        "frames": int(keypoints.shape[0]),
+        "fps": motion.fps,
+        "devices": ["head", "left_hand", "right_hand"],
+        "frame": "world" if world else "first frame at the origin, heading +x",
+    }
+    if json_output:
+        typer.echo(json.dumps(summary, indent=2))
+        return
+    typer.echo(f"wrote {out}: {summary['frames']} frames at {motion.fps:g} fps of G1-proxy devices ({summary['frame']})")
