@@ -27,7 +27,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 README = REPO_ROOT / "README.md"
 FENCE = re.compile(r"```(bash|python)\n(.*?)```", re.DOTALL)
 _IGNORE_ANYWHERE = shutil.ignore_patterns(".git", "__pycache__", "*.egg-info", "build", ".pytest_cache")
-_IGNORE_AT_ROOT = {"runs", "data", "kick.gif", "walk.npz"}  # what the README's commands write (a developer's leftovers)
+_IGNORE_AT_ROOT = {"runs", "data", "kick.gif", "walk.npz", "kick.npz", "dance.npz", "salsa.npz", "follow.npz",
+                   "hands_up_devices.npz", "teleop.npz"}  # what the README's commands write (a developer's leftovers)
 
 
 def _copy_ignore(directory: str, names: list[str]) -> set[str]:
@@ -113,6 +114,8 @@ def test_every_readme_command_runs(sandbox):
     gif = repo / "kick.gif"
     assert gif.is_file() and gif.read_bytes()[:6] in (b"GIF87a", b"GIF89a")
     assert (repo / "walk.npz").is_file()
+    for name in ("kick", "dance", "salsa", "follow", "teleop"):  # one per modality of the shipped model
+        assert (repo / f"{name}.npz").is_file(), name
     # the plugin went into the sandbox venv only
     here = subprocess.run([sys.executable, "-m", "pip", "show", "omg-waypoint"], capture_output=True, text=True)
     assert here.returncode != 0, "omg-waypoint must not be installed in the test environment"

@@ -73,7 +73,6 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("run", type=Path, help="Training run directory (omg train --out).")
     parser.add_argument("--eval-dir", type=Path, action="append", default=[], help="An `omg eval --out` directory.")
-    parser.add_argument("--base-run", type=Path, help="The run RUN was fine-tuned from (recorded with it).")
     parser.add_argument("--dest", type=Path, default=DEFAULT_DEST)
     parser.add_argument("--max-mb", type=float, default=20.0)
     parser.add_argument(
@@ -107,17 +106,14 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"{args.run}: modality {config.kind!r} names a machine-specific encoder path {encoder!r}")
     metadata = dict(checkpoint.metadata)
     metadata["training"] = {**metadata.get("training", {}), **_training_record(args.run)}
-    if args.base_run is not None:
-        metadata["training"]["base"] = _training_record(args.base_run)
     lineage = _lineage(args.run)
     if lineage:
         metadata["training"]["lineage"] = lineage
-    metadata["training"]["total_steps"] = metadata["training"]["steps"] + sum(
-        stage.get("steps", 0) + (stage.get("base") or {}).get("steps", 0) for stage in lineage
-    )
+    metadata["training"]["total_steps"] = metadata["training"]["steps"] + sum(stage.get("steps", 0) for stage in lineage)
     metadata["data"] = {
-        "dataset": "g1-moves (experientialtech/g1-moves), CC-BY-4.0: 52 clips at 30 FPS",
-        "split": "clip-level: sha256('0:<clip>') < 0.1 -> held out (val)",
+        "dataset": "g1-moves (experientialtech/g1-moves), CC-BY-4.0: 52 clips at 30 FPS, plus a retimed copy of each "
+        "dance clip dancing to real music (a proxy pairing: experiments/default_model/audio_proxy.py)",
+        "split": "clip-level: sha256('0:<clip>') < 0.1 -> held out (val); a copy shares its clip's split",
         "held_out_clips": sorted(_held_out_clips(args.run)),
     }
     if args.eval_dir:
@@ -149,15 +145,36 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _lineage(run: Path) -> list[dict[str, Any]]:
-    """The training of the model RUN was fine-tuned from when it was carried over (migrate_codec.py)."""
+    """The stages RUN was fine-tuned from, newest first: each earlier run's training record, down to a shipped
+    checkpoint's own recorded training (and, for a model carried over by migrate_codec.py, its origin)."""
+    stages: list[dict[str, Any]] = []
     config = json.loads((run / "train_config.json").read_text())
     base = (config.get("finetune") or {}).get("base")
-    if not base or not (Path(base) / "config.json").is_file():
-        return []
-    migrated = json.loads((Path(base) / "config.json").read_text()).get("metadata", {}).get("migrated_from")
-    if not migrated:
-        return []
-    return [{"stage": "omg 0.1 default model, migrated to the official codec by migrate_codec.py", **(migrated.get("training") or {})}]
+    seen = {run.resolve()}
+    while base:
+        path = Path(base)
+        if path.resolve() in seen:
+            break
+        seen.add(path.resolve())
+        if (path / "metrics.jsonl").is_file() and (path / "train_config.json").is_file():  # an earlier stage's run
+            record = _training_record(path)
+            stages.append({"stage": f"fine-tune adding {(record['config'].get('finetune') or {}).get('modality')!r}",
+                           **record})
+            base = (record["config"].get("finetune") or {}).get("base")
+            continue
+        if (path / "config.json").is_file():  # a checkpoint: its own recorded training ends the chain
+            meta = json.loads((path / "config.json").read_text()).get("metadata", {})
+            training = dict(meta.get("training") or {})
+            if training:
+                steps = training.get("total_steps", training.get("steps", 0))
+                stages.append({"stage": "the model this was fine-tuned from (its recorded training)",
+                               "steps": steps, **{k: training[k] for k in ("config", "lineage") if k in training}})
+            migrated = meta.get("migrated_from")
+            if migrated and not training.get("lineage"):
+                stages.append({"stage": "omg 0.1 default model, migrated to the official codec by migrate_codec.py",
+                               **(migrated.get("training") or {})})
+        break
+    return stages
 
 
 def _held_out_clips(run: Path) -> list[str]:

@@ -186,8 +186,8 @@ def generate(
         typer.Option(
             "--guidance",
             help="CFG: one global scale (2.5) or per-modality scales (text=3,audio=1.5). "
-            "Default: the model's recommended scales (config.json: recommended_guidance), else 2.5 for one "
-            "modality and each modality's default for several.",
+            "Default: the model's recommended scales (config.json: recommended_guidance), else the paper's: "
+            "2.5 for one modality (human_ref alone 2.0) and each modality's default for several (text 3 + audio 1.5).",
         ),
     ] = None,
     condition_sequence: Annotated[
