@@ -1,38 +1,59 @@
 #!/usr/bin/env bash
-# How the shipped default model (omg_core/assets/models/default) was made, start to end.
-# WORK is scratch space outside the repository; ../shared/data/g1-moves is the real G1 motion.
+# How the shipped default model v2 (omg_core/assets/models/default: text, audio, human_ref, pico) was made,
+# start to end. WORK is scratch space outside the repository; ../shared/data holds the real G1 motion and music.
+# Every training stage checkpoints and resumes: rerun this script after an interruption.
 set -euo pipefail
-WORK=${WORK:-/work/omg-work}
 HERE=$(cd "$(dirname "$0")" && pwd)
+REPO=$(cd "$HERE/../.." && pwd)
+WORK=${WORK:-$REPO/../omg-work}
+OMG="python -m omg_core.cli.main"
+export OMP_NUM_THREADS=1  # one thread is fastest on a shared 2-core CPU; bf16 autocast is slower there (fp32)
+mkdir -p "$WORK"
 
-# 1. data: g1-moves at 30 FPS + captions + a human_ref proxy per clip, 5 of 52 clips held out
-python "$HERE/build_dataset.py" "$WORK"
-# 2. train (2-core CPU: about 75 min; resumable with --resume after any interruption)
-omg train --config "$HERE/train.yaml" --data "$WORK/dataset" --out "$WORK/default-run" --json
-# 2b. continue it with noise augmentation of the history (robustness to its own history when replanning)
-omg finetune --modality text --from "$WORK/default-run" --data "$WORK/dataset" --out "$WORK/hn-run" --steps 1500 \
-    --batch-size 64 --lr 2e-4 --set lr_schedule.warmup_steps=50 --set lr_schedule.min_lr=1e-5 --set ema.enabled=true \
-    --set ema.decay=0.999 --set history_noise=0.3 --set checkpoint.every=250 --set checkpoint.keep_last=2 \
-    --set validation.every=500 --set validation.max_batches=8 --json
-# 2c. continue it with the clips' openings oversampled (25 % of samples), so that the caption matters
-python "$HERE/openings.py" --base "$WORK/hn-run" --data "$WORK/dataset" --out "$WORK/op-run" --steps 2500
-# 3. stage it with its recommended guidance (text 1.0: no CFG; 2.5 drifts in long rollouts), then evaluate it
-#    on the held-out clips (val split) exactly as `omg generate` runs it: 2 s reconstruction vs the
-#    repeat-last-frame baseline, 30 s rollouts, and whether the caption is followed from rest
-#    --data adds the training frames' per-channel range to the normalizer: generation clips each step's x0 to it
-python "$HERE/ship.py" "$WORK/op-run" --guidance text=1.0 --data "$WORK/dataset" --dest "$WORK/op-ship"
-omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task human_ref --num-samples 64 --out "$WORK/ev-hr" --json
-omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task text --num-samples 64 --out "$WORK/ev-text" --json
-omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task text --num-samples 64 --samples-per-window 8 --no-sim \
-    --out "$WORK/ev-text-k8" --json
-omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task rollout --num-samples 24 --execute-seconds 0.5 \
-    --no-sim --out "$WORK/ev-roll-05" --json
-omg eval --model "$WORK/op-ship" --data "$WORK/dataset" --task rollout --num-samples 24 --execute-seconds 2.0 \
-    --no-sim --out "$WORK/ev-roll-2" --json
-python "$HERE/text_openings.py" --model "$WORK/op-ship" --data "$WORK/dataset" --split train --json
-python "$HERE/text_openings.py" --model "$WORK/op-ship" --data "$WORK/dataset" --split val --json
-# 4. copy it into the package (fails over 20 MB)
-python "$HERE/ship.py" "$WORK/op-run" --guidance text=1.0 --data "$WORK/dataset" --base-run "$WORK/hn-run" \
-    --eval-dir "$WORK/ev-hr" --eval-dir "$WORK/ev-text" --eval-dir "$WORK/ev-text-k8" --eval-dir "$WORK/ev-roll-05" \
-    --eval-dir "$WORK/ev-roll-2"
+# 0. the start: default model v1 (text + human_ref; omg 0.1's model carried over to the official feature codec by
+#    migrate_codec.py, then 600 steps of openings.py), as committed in d129ab0. Its own recipe is run.sh at d129ab0.
+if [ ! -f "$WORK/base-v1/config.json" ]; then
+    mkdir -p "$WORK/base-v1.tmp"
+    git -C "$REPO" archive d129ab0 omg_core/assets/models/default | tar -x -C "$WORK/base-v1.tmp"
+    mv "$WORK/base-v1.tmp/omg_core/assets/models/default" "$WORK/base-v1" && rm -rf "$WORK/base-v1.tmp"
+fi
+
+# 1. data: g1-moves at 30 FPS + captions + a human_ref proxy per clip, and a retimed copy of every dance clip dancing
+#    to real music (the audio proxy, audio_proxy.py; held-out clips hear music no training clip hears).
+python "$HERE/build_dataset.py" "$WORK"          # -> WORK/dataset, WORK/audio-proxy.json
+
+# 2. add audio: zero-init audio encoder + FiLM adapter on the v1 model, every weight trained, openings oversampled
+python "$HERE/openings.py" --modality audio --base "$WORK/base-v1" --data "$WORK/dataset" --out "$WORK/audio-run" \
+    --steps 1500 --threads 1 --precision fp32
+# 3. add pico (derived from each window's motion: the devices a G1 would wear), dropped half the time so that the
+#    other modalities keep training without it
+python "$HERE/openings.py" --modality pico --modality-config '{"dropout": 0.5}' --base "$WORK/audio-run" \
+    --data "$WORK/dataset" --out "$WORK/pico-run" --steps 1000 --threads 1 --precision fp32
+
+# 4. stage it (recommended guidance text 1.0, as v1: 2.5 drifts in long text rollouts; x0 clipped to the data range)
+python "$HERE/ship.py" "$WORK/pico-run" --guidance text=1.0 --data "$WORK/dataset" --dest "$WORK/v2-ship"
+M="$WORK/v2-ship"; D="$WORK/dataset"
+# 5. evaluate on the held-out clips (val split), exactly as omg generate runs it
+$OMG eval --model "$M" --data "$D" --task human_ref --num-samples 64 --no-sim --out "$WORK/ev-hr" --json > "$WORK/ev-hr.json"
+$OMG eval --model "$M" --data "$D" --task pico --num-samples 64 --no-sim --out "$WORK/ev-pico" --json > "$WORK/ev-pico.json"
+$OMG eval --model "$M" --data "$D" --task pico --num-samples 64 --no-sim --guidance pico=0 \
+    --out "$WORK/ev-pico-dropped" --json > "$WORK/ev-pico-dropped.json"          # the same model, pico dropped
+$OMG eval --model "$M" --data "$D" --task audio --num-samples 64 --no-sim --out "$WORK/ev-audio" --json > "$WORK/ev-audio.json"
+$OMG eval --model "$M" --data "$D" --task audio --num-samples 64 --no-sim --pairing shuffled \
+    --out "$WORK/ev-audio-shuffled" --json > "$WORK/ev-audio-shuffled.json"     # another window's music
+$OMG eval --model "$M" --data "$D" --task text --num-samples 64 --no-sim --samples-per-window 8 \
+    --out "$WORK/ev-text-k8" --json > "$WORK/ev-text-k8.json"
+$OMG eval --model "$M" --data "$D" --task rollout --num-samples 24 --execute-seconds 2.0 --no-sim \
+    --out "$WORK/ev-roll-2" --json > "$WORK/ev-roll-2.json"
+$OMG eval --model "$M" --data "$D" --task rollout --num-samples 24 --execute-seconds 0.5 --no-sim \
+    --out "$WORK/ev-roll-05" --json > "$WORK/ev-roll-05.json"
+python "$HERE/text_openings.py" --model "$M" --data "$D" --split train --json > "$WORK/openings-train.json"
+python "$HERE/text_openings.py" --model "$M" --data "$D" --split val --json > "$WORK/openings-val.json"
+python "$HERE/vision_x0_change.py" --model "$M" --data "$D" --json > "$WORK/vision-x0.json"
+
+# 6. copy it into the package (fails over 20 MB), with the evaluations' summaries in its metadata
+python "$HERE/ship.py" "$WORK/pico-run" --guidance text=1.0 --data "$D" --eval-dir "$WORK/ev-hr" \
+    --eval-dir "$WORK/ev-pico" --eval-dir "$WORK/ev-pico-dropped" --eval-dir "$WORK/ev-audio" \
+    --eval-dir "$WORK/ev-audio-shuffled" --eval-dir "$WORK/ev-text-k8" --eval-dir "$WORK/ev-roll-2" \
+    --eval-dir "$WORK/ev-roll-05"
 # The shipped default model (omg_core/assets/models/default): see experiments/default_model/MODEL_CARD.md.
