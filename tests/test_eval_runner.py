@@ -312,6 +312,25 @@ def test_several_draws_per_window_are_refused_where_they_mean_nothing(work, tmp_
                  motions_dir=tmp_path)
 
 
+def test_shuffled_pairing_gives_each_window_another_windows_condition(work):
+    from omg_core.eval.runner import shuffled_pairing
+
+    for count in (2, 3, 17):
+        pairing = shuffled_pairing(count, seed=4)
+        assert sorted(pairing.tolist()) == list(range(count)) and (pairing != np.arange(count)).all()
+    assert shuffled_pairing(17, 4).tolist() == shuffled_pairing(17, 4).tolist()  # seeded
+    common = dict(task="audio", num_samples=4, split="train", steps=1, simulate=False)
+    matched = run_eval(EvalConfig(**common), work["dataset"], model=work["run"])
+    shuffled = run_eval(EvalConfig(**common, pairing="shuffled"), work["dataset"], model=work["run"])
+    assert [s.window for s in matched.samples] == [s.window for s in shuffled.samples]  # same windows, scored alike
+    sources = shuffled.details["pairing"]["conditions_from"]
+    assert sorted(sources) == [s.index for s in matched.samples] and "pairing" not in matched.details
+    assert all(source != sample.index for source, sample in zip(sources, shuffled.samples))
+    floored = run_eval(EvalConfig(**common, fid_std_floor=0.3), work["dataset"], model=work["run"])
+    assert floored.details["audio"]["fid"] == "std floor 0.3 x median"
+    assert matched.details["audio"]["fid"] == "literature (std + 1e-10)"
+
+
 def test_run_eval_python_api_without_simulation(work):
     result = run_eval(EvalConfig(task="human_ref", num_samples=3, split="train", steps=1, simulate=False),
                       work["dataset"], model=work["run"])

@@ -828,6 +828,12 @@ def run_eval(
             rows, generated, baseline, dataset, text_evaluator, draws
         )
     details = {"num_samples": len(samples), "fps": fps, "horizon": horizon, "frames": frames, **details}
+    if config.pairing == "shuffled" and motions_dir is None:
+        pairing = shuffled_pairing(len(samples), config.seed)
+        details["pairing"] = {
+            "mode": "shuffled",
+            "conditions_from": [samples[int(i)].index for i in pairing],  # sample i was generated from this one's
+        }
     details["quality_bar"] = _quality_bar(config.task, metrics, baseline_metrics)
     timings["simulate_s"] = rows.simulate_s
     timings["metrics_s"] = time.perf_counter() - start_metrics - rows.simulate_s
