@@ -13,6 +13,10 @@ import torch
 # processes with pytest-xdist anyway.
 torch.set_num_threads(1)
 
+# AccelerationConfig.auto() (the pipeline's default) would time every backend, ONNX export included, for each
+# new model a test builds: tests pin it to PyTorch fp32; tests/test_autotune.py turns it on where it is tested.
+os.environ.setdefault("OMG_AUTOTUNE", "0")
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("OMG_SHARED", REPO_ROOT.parent / "shared"))
 G1_MOVES = SHARED / "data" / "g1-moves"

@@ -15,7 +15,17 @@ field of :class:`AccelerationConfig` and each can be switched off:
 ``precision="bf16"``
     The per-step backbone runs from a bfloat16 copy of its weights (conditions
     are still encoded in fp32 and cast once; the DDIM arithmetic stays fp32).
-    Not bit-equal to fp32: the deviation is reported, not asserted away.
+    Not bit-equal to fp32: the deviation is reported, not asserted away. Fast
+    only where the CPU has bf16 matrix units (AMX, AVX-512 BF16) or on a GPU;
+    on AVX2-only CPUs it is 3-8x *slower* than fp32.
+``precision="int8"``
+    Dynamic int8 quantization of the transformer blocks' linear layers (weights
+    int8 per tensor, activations quantized per call), on a copy of the backbone;
+    with the ONNX Runtime backend, the export quantized the same way.
+``backend="auto"``
+    :mod:`omg_core.runtime.autotune` times the candidate backends on this
+    machine for this model once, keeps the fastest that stays within the
+    accuracy bound (never one slower than fp32 eager), and caches the decision.
 ``dit_cache``
     A timestep cache in the spirit of TeaCache (Liu et al., 2025) / FORA: the
     transformer blocks are skipped at a step when the accumulated relative L1
@@ -50,10 +60,11 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
-from torch import Tensor
+from torch import Tensor, nn
 
 from omg_core.diffusion.guidance import HISTORY_KEY, Guidance, GuidancePlan
 from omg_core.diffusion.sampling import X0Projection
+from omg_core.diffusion.samplers import Scheduler
 from omg_core.diffusion.scheduler import DDIMScheduler
 from omg_core.errors import ConfigError
 from omg_core.model.conditioning import (
@@ -66,6 +77,7 @@ from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.dit import BlocksFn, MotionDiT, StepContext, combine_modulations
 
 if TYPE_CHECKING:
+    from omg_core.runtime.autotune import AutoDecision
     from omg_core.runtime.export import OnnxDenoiser
 
 __all__ = [
@@ -79,9 +91,11 @@ __all__ = [
     "combine_modulations",
     "denoise_prepared",
     "expand_branches",
+    "quantized_backbone",
 ]
 
-Precision = Literal["fp32", "bf16"]
+Precision = Literal["fp32", "bf16", "int8"]
+Backend = Literal["torch", "onnxruntime", "auto"]
 
 
 class DiTCacheConfig(BaseModel):
@@ -121,6 +135,27 @@ class AccelerationConfig(BaseModel):
     )
     compile: bool = Field(False, description="torch.compile the DiT block stack (weights frozen with inductor).")
     compile_backend: str = Field("inductor", min_length=1, description="torch.compile backend ('inductor', 'eager').")
+    backend: Backend = Field(
+        "torch",
+        description="What runs the denoiser steps: 'torch', 'onnxruntime' (an export of the model) or 'auto' "
+        "(measured per machine and model, see omg_core.runtime.autotune).",
+    )
+    ort_threads: int | None = Field(
+        None, ge=1, le=1024, description="ONNX Runtime intra-op threads (None: torch's thread count)."
+    )
+
+    @classmethod
+    def auto(cls, **overrides: Any) -> AccelerationConfig:
+        """The backend chosen by measurement on this machine (the default of ``generate``, ``stream``, ``serve``).
+
+        ``overrides`` keep their value in the decision (e.g. ``dit_cache=DiTCacheConfig()``); the tuner picks
+        ``backend``, ``precision`` and ``ort_threads``.
+        """
+        return cls(backend="auto", **overrides)
+
+    @property
+    def is_auto(self) -> bool:
+        return self.backend == "auto"
 
     @classmethod
     def naive(cls) -> AccelerationConfig:
@@ -129,13 +164,18 @@ class AccelerationConfig(BaseModel):
 
     @classmethod
     def fastest(cls, *, dit_cache_threshold: float | None = None) -> AccelerationConfig:
-        """Batched CFG + context caching + bf16 + DiT cache (the best CPU row of ``omg bench``)."""
+        """Batched CFG + context caching + bf16 + DiT cache (the best row of ``omg bench`` on AMX CPUs and GPUs).
+
+        On CPUs without bf16 matrix units bf16 is several times slower than fp32: use :meth:`auto` instead.
+        """
         dit_cache = DiTCacheConfig() if dit_cache_threshold is None else DiTCacheConfig(threshold=dit_cache_threshold)
         return cls(precision="bf16", dit_cache=dit_cache)
 
     def describe(self) -> str:
         """A short human-readable summary, e.g. ``batched-cfg+context-cache+bf16``."""
         parts = []
+        if self.backend == "auto":
+            parts.append("auto")
         if self.batched_cfg:
             parts.append("batched-cfg")
         if self.cache_context:
@@ -146,6 +186,8 @@ class AccelerationConfig(BaseModel):
             parts.append(f"dit-cache({self.dit_cache.threshold:g})")
         if self.compile:
             parts.append(f"compile({self.compile_backend})")
+        if self.backend == "onnxruntime":
+            parts.append("onnxruntime" if self.ort_threads is None else f"onnxruntime({self.ort_threads}t)")
         return "+".join(parts) or "naive"
 
 
@@ -240,6 +282,26 @@ class DiTCacheState:
         self.step += 1
 
 
+def quantized_backbone(backbone: MotionDiT) -> MotionDiT:
+    """A copy of ``backbone`` whose transformer blocks' linear layers are dynamically int8-quantized.
+
+    Weights become int8 (per tensor), activations are quantized per call (``torch.ao`` dynamic quantization,
+    fbgemm on x86, qnnpack on ARM). The input / output projections and the timestep MLP stay fp32: they are a
+    small part of a step and the timestep embedding is precision-sensitive.
+    """
+    import warnings
+
+    from torch.ao.quantization import quantize_dynamic
+
+    quantized = copy.deepcopy(backbone).float().eval()
+    quantized.requires_grad_(False)
+    with warnings.catch_warnings():
+        # torch.ao's eager quantization is deprecated in favour of torchao, which is not a dependency.
+        warnings.simplefilter("ignore")
+        quantized.blocks = quantize_dynamic(quantized.blocks, {nn.Linear}, dtype=torch.qint8)
+    return quantized
+
+
 def denoise_prepared(
     backbone: MotionDiT,
     x_t: Tensor,
@@ -260,8 +322,9 @@ def denoise_prepared(
 class SamplingStats:
     """What one sampling call did and how long it took.
 
+    guided_steps:  steps that ran every CFG branch (the others, outside a guidance interval, one).
     nfe:           branch predictions whose transformer blocks actually ran.
-    nfe_nominal:   steps x branches (what the sampler would run without the DiT cache).
+    nfe_nominal:   branch predictions the sampler would run without the DiT cache.
     backend_calls: denoiser forward calls that ran the blocks (after CFG batching).
     skipped_calls: denoiser calls answered from the DiT cache.
     branches:      CFG branches per step.
@@ -272,6 +335,7 @@ class SamplingStats:
 
     steps: int
     branches: int
+    guided_steps: int = 0
     nfe: int = 0
     nfe_nominal: int = 0
     backend_calls: int = 0
@@ -285,6 +349,7 @@ class SamplingStats:
         return {
             "steps": self.steps,
             "branches": self.branches,
+            "guided_steps": self.guided_steps,
             "nfe": self.nfe,
             "nfe_nominal": self.nfe_nominal,
             "backend_calls": self.backend_calls,
@@ -311,16 +376,20 @@ def _sync(device: torch.device) -> None:
 
 
 class GuidedSampler:
-    """DDIM (eta = 0) with classifier-free guidance over ``model``, accelerated as ``acceleration`` says.
+    """A scheduler (DDIM by default) with classifier-free guidance over ``model``, accelerated as ``acceleration`` says.
 
     Args:
         model: the denoiser (in eval mode; its parameters must not change while the
-            sampler is in use, because the bf16 copy and compiled blocks are built once).
-        acceleration: the switches (default: :class:`AccelerationConfig`()).
+            sampler is in use, because the bf16 / int8 copy and compiled blocks are built once).
+        acceleration: the switches (default: :class:`AccelerationConfig`()). ``backend="auto"``
+            is resolved here, once (:func:`omg_core.runtime.autotune.resolve_auto`; the decision is
+            :attr:`decision`); ``backend="onnxruntime"`` without ``onnx`` exports the model into the
+            user cache on first use.
         onnx: an :class:`~omg_core.runtime.export.OnnxDenoiser` (or the path of an
             exported ``.onnx``) to run the per-step denoiser in ONNX Runtime; needs
-            ``cache_context`` and fp32, and cannot be combined with compile; the DiT cache works
-            with it (skipped steps run the cheap input and output projections in PyTorch).
+            ``cache_context`` and the file's precision (fp32, or int8 for a quantized export), and cannot be
+            combined with compile; the DiT cache works with it (skipped steps run the cheap input and output
+            projections in PyTorch).
     """
 
     def __init__(
@@ -333,28 +402,49 @@ class GuidedSampler:
         if not isinstance(model, OMGDenoiser):
             raise ConfigError(f"GuidedSampler needs an OMGDenoiser, got {type(model).__name__}")
         self.model = model
-        self.acceleration = acceleration if acceleration is not None else AccelerationConfig()
-        acc = self.acceleration
+        acc = acceleration if acceleration is not None else AccelerationConfig()
+        self.decision: AutoDecision | None = None
+        if acc.is_auto:
+            if onnx is not None:  # an explicit export is the choice
+                from omg_core.runtime.export import OnnxDenoiser
+
+                onnx = onnx if isinstance(onnx, OnnxDenoiser) else OnnxDenoiser(onnx)
+                acc = acc.model_copy(update={"backend": "onnxruntime", "precision": onnx.precision})
+            else:
+                from omg_core.runtime.autotune import resolve_auto
+
+                self.decision = resolve_auto(model, acc)
+                acc = self.decision.acceleration
+        self.acceleration = acc
         if acc.dit_cache is not None and not acc.cache_context:
             raise ConfigError("dit_cache needs cache_context=True (the cache works on the per-chunk prepared context)")
+        if acc.backend == "onnxruntime" and onnx is None:
+            from omg_core.runtime.autotune import onnx_session
+
+            onnx = onnx_session(model, precision=acc.precision, threads=acc.ort_threads)
         self.onnx: OnnxDenoiser | None = None
         if onnx is not None:
             from omg_core.runtime.export import OnnxDenoiser
 
-            self.onnx = onnx if isinstance(onnx, OnnxDenoiser) else OnnxDenoiser(onnx)
+            self.onnx = onnx if isinstance(onnx, OnnxDenoiser) else OnnxDenoiser(onnx, threads=acc.ort_threads)
             problems = [
                 name
                 for name, bad in (
                     ("cache_context=False", not acc.cache_context),
-                    ("precision='bf16'", acc.precision != "fp32"),
+                    ("precision='bf16'", acc.precision == "bf16"),
                     ("compile", acc.compile),
                 )
                 if bad
             ]
             if problems:
                 raise ConfigError(
-                    f"the ONNX Runtime backend runs the exported fp32 denoiser on a prepared context; "
+                    f"the ONNX Runtime backend runs the exported denoiser on a prepared context; "
                     f"it cannot be combined with {', '.join(problems)}"
+                )
+            if acc.precision != self.onnx.precision:
+                raise ConfigError(
+                    f"{self.onnx.path}: the export's weights are {self.onnx.precision}, the acceleration asks for "
+                    f"precision={acc.precision!r}"
                 )
             self.onnx.check_compatible(model)
         self._step_backbone: MotionDiT | None = None
@@ -374,12 +464,17 @@ class GuidedSampler:
         return next(self.model.backbone.parameters()).dtype
 
     def step_backbone(self) -> MotionDiT:
-        """The backbone the steps run: the model's own, or a bf16 copy of it (made on first use)."""
+        """The backbone the steps run: the model's own, or a bf16 / int8 copy of it (made on first use).
+
+        With the ONNX backend this is the fp32 backbone (the DiT cache's projections run in it).
+        """
         if self._step_backbone is None:
             backbone = self.model.backbone
             if self.acceleration.precision == "bf16":
                 backbone = copy.deepcopy(backbone).to(torch.bfloat16).eval()
                 backbone.requires_grad_(False)
+            elif self.acceleration.precision == "int8" and self.onnx is None:
+                backbone = quantized_backbone(backbone)
             self._step_backbone = backbone
         return self._step_backbone
 
@@ -431,16 +526,21 @@ class GuidedSampler:
         num_inference_steps: int = 50,
         generator: torch.Generator | None = None,
         x_T: Tensor | None = None,
-        scheduler: DDIMScheduler | None = None,
+        scheduler: Scheduler | None = None,
         x0_projection: X0Projection | None = None,
+        guidance_interval: tuple[int, int] | None = None,
     ) -> SampleResult:
         """Sample normalized x0 [B,H,F] for ``conditions`` (which must include ``history`` [B,L,F]).
 
         guidance: how the modalities are combined (default: no CFG).
         generator: draws the starting noise on the CPU (so a seed gives the same
             sample on any device); ``x_T`` [B,H,F] gives it explicitly instead.
-        x0_projection: applied to every step's x0 prediction [B,H,F] before the DDIM update
+        scheduler: DDIM (default), DPM-Solver++ or any object with the scheduler surface
+            (:class:`~omg_core.diffusion.samplers.Scheduler`); its timesteps are set here.
+        x0_projection: applied to every step's x0 prediction [B,H,F] before the scheduler update
             (:class:`omg_core.runtime.DataRangeProjection`); None: the paper's plain update.
+        guidance_interval: ``(low, high)``: CFG only at steps whose timestep is in [low, high]; the others
+            run the single all-conditions branch. None: CFG at every step.
         """
         if HISTORY_KEY not in conditions:
             raise ModelInputError(f"conditions: missing {HISTORY_KEY!r} (the motion history [B,L,F])")
@@ -460,29 +560,48 @@ class GuidedSampler:
             x_t = x_T.to(device=device, dtype=torch.float32)
         scheduler = scheduler if scheduler is not None else DDIMScheduler()
         scheduler.set_timesteps(num_inference_steps)
+        timesteps = [int(t) for t in scheduler.timesteps.tolist()]
         plan = guidance.plan(list(conditions))
-        stats = SamplingStats(steps=num_inference_steps, branches=plan.nfe, acceleration=self.describe())
-        stats.nfe_nominal = num_inference_steps * plan.nfe
+        # Outside the guidance interval a step runs only the branch that keeps every given modality.
+        conditional = GuidancePlan(
+            branches=(frozenset(n for n in conditions if n != HISTORY_KEY),), scales=(), null_base=False
+        )
+        guided = [guidance_interval is None or guidance_interval[0] <= t <= guidance_interval[1] for t in timesteps]
+        if not plan.null_base:
+            guided = [True] * len(timesteps)  # nothing to skip: the plan already is one branch
+        stats = SamplingStats(steps=len(timesteps), branches=plan.nfe, acceleration=self.describe())
+        stats.guided_steps = sum(guided)
+        stats.nfe_nominal = sum(plan.nfe if g else 1 for g in guided)
 
+        guided_steps = sum(guided)
         if acc.cache_context:
-            step_fn = self._cached_steps(conditions, plan, batch, num_inference_steps, stats)
+            full = self._cached_steps(conditions, plan, batch, guided_steps, stats) if guided_steps else None
+            single = (
+                self._cached_steps(conditions, conditional, batch, len(timesteps) - guided_steps, stats)
+                if guided_steps < len(timesteps)
+                else None
+            )
         else:
-            step_fn = self._uncached_steps(conditions, guidance, batch, stats)
+            full = self._uncached_steps(conditions, guidance, batch, stats)
+            single = self._uncached_steps(conditions, Guidance.none(), batch, stats)
 
-        x0_pred = x_t
-        for timestep in scheduler.timesteps.tolist():
+        for timestep, with_cfg in zip(timesteps, guided, strict=True):
             t_batch = torch.full((batch,), timestep, dtype=torch.long, device=device)
+            step_fn = full if with_cfg else single
+            assert step_fn is not None
             x0_pred = step_fn(x_t, t_batch)
             if x0_projection is not None:
                 x0_pred = x0_projection(x0_pred)
             x_t = scheduler.step(x0_pred.float(), timestep, x_t)
         _sync(device)
         stats.sampling_s = time.perf_counter() - start
-        return SampleResult(x0=x0_pred.float(), stats=stats, guidance_plan=plan)
+        # The schedulers end on the clean sample (DDIM: abar = 1; DPM-Solver: sigma = 0), for DDIM exactly
+        # the last x0 prediction.
+        return SampleResult(x0=x_t.float(), stats=stats, guidance_plan=plan)
 
     def describe(self) -> str:
         text = self.acceleration.describe()
-        return f"{text}+onnxruntime" if self.onnx is not None else text
+        return f"{text}+onnxruntime" if self.onnx is not None and self.acceleration.backend != "onnxruntime" else text
 
     def _timed(self, stats: SamplingStats, function: Callable[[], Tensor]) -> Tensor:
         device = self.device
@@ -531,7 +650,7 @@ class GuidedSampler:
         encode_start = time.perf_counter()
         prepared = [self.prepare(expand_branches(conditions, group, batch)) for group in groups]
         _sync(self.device)
-        stats.encode_s = time.perf_counter() - encode_start
+        stats.encode_s += time.perf_counter() - encode_start
         caches = [None if acc.dit_cache is None else DiTCacheState(acc.dit_cache, num_steps) for _ in groups]
 
         def step(x_t: Tensor, t: Tensor) -> Tensor:

@@ -67,6 +67,7 @@ __all__ = [
     "export_pretrained_onnx",
     "modulation_kinds",
     "onnx_available",
+    "quantize_onnx",
 ]
 
 ONNX_FORMAT = "omg-denoiser-onnx"
@@ -378,6 +379,41 @@ def export_onnx(
     )
 
 
+WEIGHTS_KEY = "omg.weights"
+
+
+def quantize_onnx(source: str | os.PathLike, out: str | os.PathLike) -> Path:
+    """An int8 copy of the export ``source`` (ONNX Runtime dynamic quantization of its MatMul / Gemm weights).
+
+    Weights are stored int8 (per tensor, signed), activations are quantized per call by the
+    ``DynamicQuantizeLinear`` nodes the quantizer inserts; the ``omg.*`` metadata is kept and
+    ``omg.weights`` records ``int8``. Written atomically. ONNX Runtime's int8 kernels use AVX2 /
+    AVX-512 VNNI on x86 and NEON dot products on ARM.
+    """
+    _require_onnx("onnx", "onnxruntime")
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    source, out = Path(source), Path(out)
+    metadata = {prop.key: prop.value for prop in onnx.load(str(source), load_external_data=False).metadata_props}
+    if metadata.get("omg.format") != ONNX_FORMAT:
+        raise ExportError(f"{source}: not an OMG denoiser export (omg.format is {metadata.get('omg.format')!r})")
+    if metadata.get(WEIGHTS_KEY, "fp32") != "fp32":
+        raise ExportError(f"{source}: already quantized ({WEIGHTS_KEY} = {metadata[WEIGHTS_KEY]})")
+    from omg_core.fileio import atomic_path
+
+    with atomic_path(out) as staging:
+        with _quiet_logger(""):
+            quantize_dynamic(str(source), str(staging), weight_type=QuantType.QInt8)
+        model = onnx.load(str(staging))
+        del model.metadata_props[:]
+        for key, value in {**metadata, WEIGHTS_KEY: "int8"}.items():
+            entry = model.metadata_props.add()
+            entry.key, entry.value = key, value
+        onnx.save(model, str(staging))
+    return out
+
+
 def export_pretrained_onnx(
     path_or_id: str | os.PathLike, out: str | os.PathLike, **kwargs: Any
 ) -> OnnxExportReport:
@@ -397,6 +433,8 @@ class OnnxDenoiser:
         path: the ``.onnx`` written by :func:`export_onnx`.
         providers: ONNX Runtime execution providers (default: CUDA if available, else CPU).
         threads: intra-op threads (default: ``torch.get_num_threads()``).
+
+    ``precision`` is the export's weights: ``"fp32"``, or ``"int8"`` for a :func:`quantize_onnx` copy.
     """
 
     def __init__(self, path: str | os.PathLike, *, providers: list[str] | None = None, threads: int | None = None):
@@ -443,6 +481,10 @@ class OnnxDenoiser:
         if session_outputs != list(OUTPUT_NAMES):
             raise ExportError(f"{self.path}: graph outputs {session_outputs}, expected {list(OUTPUT_NAMES)}")
         self.providers = self.session.get_providers()
+        self.threads = options.intra_op_num_threads
+        self.precision: str = self.metadata.get(WEIGHTS_KEY, "fp32")
+        if self.precision not in ("fp32", "int8"):
+            raise ExportError(f"{self.path}: {WEIGHTS_KEY} is {self.precision!r}, expected 'fp32' or 'int8'")
 
     @property
     def modalities(self) -> list[dict[str, Any]]:

@@ -57,7 +57,7 @@ from omg_core.motion.g1 import G1, QPOS_DIM
 from omg_core.motion.io import Motion, save_motion
 from omg_core.motion.normalizer import Normalizer
 from omg_core.plugins.manager import UnknownModalityError, get_modality
-from omg_core.diffusion.scheduler import DDIMScheduler
+from omg_core.diffusion.samplers import SamplerConfig, make_scheduler, sampler_config
 from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler
 from omg_core.runtime.profiles import PROFILES, SamplingProfile, sampling_profile
 from omg_core.runtime.streaming import (
@@ -386,6 +386,7 @@ class OMG:
         ensemble_decay: float | None = None,
         clip_x0: bool | None = None,
         sampling_profile: str | None = None,
+        sampler: str | SamplerConfig | None = None,
     ) -> None:
         if not isinstance(model, OMGDenoiser):
             raise ConfigError(f"OMG needs an OMGDenoiser, got {type(model).__name__}")
@@ -397,7 +398,7 @@ class OMG:
         self.normalizer = normalizer.to(next(model.parameters()).device)
         self.config = config
         self.source = source
-        self.acceleration = acceleration if acceleration is not None else AccelerationConfig()
+        self.acceleration = acceleration if acceleration is not None else AccelerationConfig.auto()
         self.robot = robot if robot is not None else G1.load()
         self.onnx = None
         if onnx is not None:
@@ -413,6 +414,7 @@ class OMG:
         self.clip_x0 = _check_clip_x0(profile.clip_x0 if clip_x0 is None else clip_x0, self.normalizer)
         self._x0_projection = DataRangeProjection(self.normalizer) if self.normalizer.has_range else None
         self._samplers: dict[AccelerationConfig, GuidedSampler] = {}
+        self.sampler_defaults: SamplerConfig = sampler_config(sampler, default=profile.sampler)
 
     @classmethod
     def from_pretrained(
@@ -429,6 +431,7 @@ class OMG:
         clip_x0: bool | None = None,
         sampling_profile: str | None = None,
         import_options: Mapping[str, Any] | None = None,
+        sampler: str | SamplerConfig | None = None,
     ) -> OMG:
         """Load a checkpoint directory or Hugging Face hub id (None: the model shipped in the package).
 
@@ -450,6 +453,9 @@ class OMG:
         import_options: for an official ``.ckpt`` path (converted on the fly into the user cache, once):
             ``exp``, ``stats``, ``num_heads`` and the modalities' options (e.g. ``{"text-encoder": DIR}``),
             as ``omg import official`` takes them.
+        sampler: the default sampler of :meth:`generate` / :meth:`stream` (a name or a
+            :class:`~omg_core.diffusion.samplers.SamplerConfig`; None: the sampling profile's).
+        acceleration: default :meth:`AccelerationConfig.auto` (the backend measured on this machine, once).
         """
         from omg_core.model.pretrained import load_pretrained
 
@@ -475,9 +481,13 @@ class OMG:
                 f"{path_or_hub_id}: the checkpoint has no normalizer.safetensors; generation needs the feature "
                 "statistics the model was trained with (save_pretrained(..., normalizer=...))"
             )
-        acceleration = acceleration if acceleration is not None else AccelerationConfig()
+        acceleration = acceleration if acceleration is not None else AccelerationConfig.auto()
         if dtype is not None:
-            acceleration = acceleration.model_copy(update={"precision": _parse_dtype(dtype)})
+            # An explicit dtype is a choice of the PyTorch backend's precision: auto does not override it.
+            update: dict[str, Any] = {"precision": _parse_dtype(dtype)}
+            if acceleration.backend == "auto":
+                update["backend"] = "torch"
+            acceleration = acceleration.model_copy(update=update)
         g1 = robot if isinstance(robot, G1) or robot is None else G1.load(robot)
         return cls(
             model,
@@ -491,6 +501,7 @@ class OMG:
             ensemble_decay=ensemble_decay,
             clip_x0=clip_x0,
             sampling_profile=sampling_profile,
+            sampler=sampler,
         )
 
     # ------------------------------------------------------------------ properties
@@ -515,8 +526,18 @@ class OMG:
     def device(self) -> torch.device:
         return next(self.model.parameters()).device
 
+    def resolve_sampler(
+        self,
+        sampler: str | SamplerConfig | None = None,
+        *,
+        steps: int | None = None,
+        guidance_interval: tuple[int, int] | None = None,
+    ) -> SamplerConfig:
+        """The :class:`SamplerConfig` a call with these arguments uses (None: :attr:`sampler_defaults`)."""
+        return sampler_config(sampler, steps=steps, default=self.sampler_defaults, guidance_interval=guidance_interval)
+
     def sampler(self, acceleration: AccelerationConfig | None = None) -> GuidedSampler:
-        """The (cached) sampler for ``acceleration`` (default: the pipeline's)."""
+        """The (cached) sampler for ``acceleration`` (default: the pipeline's; ``auto`` is resolved on first use)."""
         acceleration = acceleration if acceleration is not None else self.acceleration
         sampler = self._samplers.get(acceleration)
         if sampler is None:
@@ -627,7 +648,7 @@ class OMG:
         start_frame: int,
         chunk_index: int,
         generator: torch.Generator,
-        steps: int,
+        sampler: SamplerConfig,
         guidance: GuidanceSpec,
         acceleration: AccelerationConfig | None,
         seam_blend_frames: int,
@@ -680,14 +701,15 @@ class OMG:
         result = self.sampler(acceleration).sample(
             conditions,
             guidance=resolved,
-            num_inference_steps=steps,
+            num_inference_steps=sampler.steps,
             generator=generator,
             x_T=x_T,
-            scheduler=DDIMScheduler(timestep_spacing=self.profile.timestep_spacing),
+            scheduler=make_scheduler(sampler, profile_spacing=self.profile.timestep_spacing),
             x0_projection=self._x0_projection if clip_x0 else None,
+            guidance_interval=sampler.guidance_interval,
         )
         if self.profile.discard_step_noise and x_T is None:
-            for _ in range(steps - 1):  # the release's sampler draws (and, at eta = 0, discards) one per step
+            for _ in range(sampler.steps - 1):  # the release's sampler draws (and, at eta = 0, discards) one per step
                 torch.randn(shape, generator=generator)
         x0 = result.x0[0]  # [1,H,F] -> [H,F] normalized
         raw = self.normalizer.denormalize(x0).double().cpu()
@@ -716,7 +738,7 @@ class OMG:
         execute_seconds: float = 0.5,
         seconds: float | None = None,
         seed: int = 0,
-        steps: int = 50,
+        steps: int | None = None,
         guidance: GuidanceSpec = None,
         closed_loop: bool = False,
         tracker: str = "pd",
@@ -725,6 +747,8 @@ class OMG:
         ensemble_decay: float | None = None,
         clip_x0: bool | None = None,
         initial_noise: Any = None,
+        sampler: str | SamplerConfig | None = None,
+        guidance_interval: tuple[int, int] | None = None,
     ) -> Iterator[StreamChunk]:
         """Online replanning: plan ``plan_seconds``, execute the first ``execute_seconds``, replan; yields chunks.
 
@@ -740,6 +764,8 @@ class OMG:
         clip_x0: override the pipeline's ``clip_x0`` (data-range clipping of each step's x0).
         initial_noise: (plans, H, F) starting noise x_T of each plan instead of drawing it from ``seed``
             (e.g. to reproduce another implementation's sample exactly).
+        sampler: ``"ddim"``, ``"dpmpp_2m"`` or a :class:`~omg_core.diffusion.samplers.SamplerConfig`
+            (None: the pipeline's :attr:`sampler_defaults`); ``steps`` and ``guidance_interval`` override its own.
         """
         blend = self.seam_blend_frames if seam_blend_frames is None else _check_seam_blend(seam_blend_frames)
         noise = _check_initial_noise(initial_noise, self.horizon, self.model.config.feature_dim)
@@ -763,8 +789,7 @@ class OMG:
             raise ConfigError(
                 f"execute_seconds={execute_seconds:g}: must give 1..{plan_frames} frames (at most plan_seconds)"
             )
-        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-            raise ConfigError(f"steps must be a positive int, got {steps!r}")
+        sampling = self.resolve_sampler(sampler, steps=steps, guidance_interval=guidance_interval)
         seed = check_seed(seed)
         end_s = seconds if seconds is not None else timeline.end
         if end_s is not None:
@@ -780,7 +805,7 @@ class OMG:
             execute_frames=execute_frames,
             total_frames=total_frames,
             seed=seed,
-            steps=steps,
+            sampler=sampling,
             guidance=guidance,
             closed_loop=closed_loop,
             tracker=tracker,
@@ -800,7 +825,7 @@ class OMG:
         execute_frames: int,
         total_frames: int | None,
         seed: int,
-        steps: int,
+        sampler: SamplerConfig,
         guidance: GuidanceSpec,
         closed_loop: bool,
         tracker: str,
@@ -829,7 +854,7 @@ class OMG:
                 start_frame=frame,
                 chunk_index=index,
                 generator=generator,
-                steps=steps,
+                sampler=sampler,
                 guidance=guidance,
                 acceleration=acceleration,
                 seam_blend_frames=seam_blend_frames,
@@ -859,7 +884,7 @@ class OMG:
                 anchor_qpos=history_qpos[-1].astype(np.float32),
                 conditions=plan.conditions,
                 plan_seconds=plan.seconds,
-                stats={**plan.stats, "guidance": plan.guidance.to_dict()},
+                stats={**plan.stats, "guidance": plan.guidance.to_dict(), "sampler": sampler.describe()},
                 sim=sim_summary,
             )
             yield chunk
@@ -876,7 +901,7 @@ class OMG:
         history: Any = None,
         seconds: float = 2.0,
         seed: int = 0,
-        steps: int = 50,
+        steps: int | None = None,
         guidance: GuidanceSpec = None,
         *,
         execute_seconds: float | None = None,
@@ -886,6 +911,8 @@ class OMG:
         ensemble_decay: float | None = None,
         clip_x0: bool | None = None,
         initial_noise: Any = None,
+        sampler: str | SamplerConfig | None = None,
+        guidance_interval: tuple[int, int] | None = None,
         **modality_inputs: Any,
     ) -> GeneratedMotion:
         """Generate ``seconds`` of motion conditioned on ``modality_inputs`` (keyword = modality name).
@@ -901,6 +928,7 @@ class OMG:
             ``execute_seconds`` shorter than the horizon).
         clip_x0: override the pipeline's ``clip_x0`` (data-range clipping of each step's x0).
         initial_noise: (plans, H, F) starting noise of each plan instead of drawing it from ``seed``.
+        sampler, steps, guidance_interval: the sampler (see :meth:`stream`; default: :attr:`sampler_defaults`).
         """
         inputs = {name: value for name, value in modality_inputs.items() if value is not None}
         self._check_modalities(list(inputs), "generate()")
@@ -917,6 +945,7 @@ class OMG:
             raise ConfigError(f"seconds must be a positive number, got {seconds!r}")
         limits.check_seconds(seconds, "seconds (motion to generate)")
         check_seed(seed)
+        sampling = self.resolve_sampler(sampler, steps=steps, guidance_interval=guidance_interval)
         fps, horizon = self.fps, self.horizon
         plan_seconds = horizon / fps
         execute = plan_seconds if execute_seconds is None else execute_seconds
@@ -929,7 +958,7 @@ class OMG:
                 execute_seconds=execute,
                 seconds=seconds,
                 seed=seed,
-                steps=steps,
+                sampler=sampling,
                 guidance=guidance,
                 closed_loop=closed_loop,
                 acceleration=acceleration,
@@ -951,12 +980,14 @@ class OMG:
             "guidance": chunks[0].stats["guidance"],
             "guidance_request": request,
             "seed": int(seed),
-            "steps": int(steps),
+            "steps": sampling.steps,
+            "sampler": sampling.model_dump(mode="json"),
             "seconds": float(seconds),
             "fps": fps,
             "history": "stand_qpos" if history is None else f"given ({self.prepare_history(history).shape[0]} frames)",
             "closed_loop": bool(closed_loop),
             "acceleration": self.sampler(acc).describe(),
+            "acceleration_auto": None if self.sampler(acc).decision is None else self.sampler(acc).decision.chosen,
             "seam_blend_frames": self.seam_blend_frames if seam_blend_frames is None else int(seam_blend_frames),
             # JSON has no infinity: "inf" (the newest plan only) is written as the string.
             "ensemble_decay": _json_decay(self.ensemble_decay if ensemble_decay is None else float(ensemble_decay)),

@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+from omg_core.diffusion.samplers import SamplerConfig
 from omg_core.diffusion.scheduler import TimestepSpacing
 from omg_core.errors import ConfigError
 
@@ -36,6 +37,7 @@ class SamplingProfile:
     lone_modality_global: bool  # a lone modality without scales gets the global 2.5, else per-modality defaults
     timestep_spacing: TimestepSpacing
     discard_step_noise: bool  # consume steps - 1 draws per plan after x_T, as the release's sampler does
+    sampler: SamplerConfig = SamplerConfig()  # the default sampler (name, steps, guidance interval)
 
 
 PROFILES: dict[str, SamplingProfile] = {
