@@ -998,6 +998,7 @@ class OMG:
                     "start_frame": chunk.start_frame,
                     "frames": chunk.num_executed,
                     "sampling_ms": chunk.stats["sampling_ms"],
+                    "plan_ms": 1e3 * chunk.plan_seconds,
                     "nfe": chunk.stats["nfe"],
                 }
                 for chunk in chunks
