@@ -134,6 +134,12 @@ def sampling_quality(
     for name in names:
         setting = settings[name]
         generated, normalized, latencies, nfes = [], [], [], []
+        # One untimed plan first: the first one loads encoders and builds the backend (tuning, export).
+        pipe.generate(
+            history=qpos_windows[0, :history_len], seconds=seconds, seed=0, sampler=setting.sampler,
+            acceleration=setting.acceleration, guidance=setting.guidance,
+            **({"text": texts[0]} if uses_text else {}),
+        )
         for i in range(len(chosen)):
             inputs = {"text": texts[i]} if uses_text else {}
             motion = pipe.generate(
