@@ -28,28 +28,19 @@ DEFAULT_SETTINGS = (
 
 
 def parse_setting(text: str):  # noqa: ANN201 - QualitySetting
-    from omg_core.diffusion.samplers import SamplerConfig
+    from omg_core.diffusion.samplers import parse_sampler
     from omg_core.runtime.acceleration import AccelerationConfig
     from omg_core.runtime.autotune import candidate_acceleration
     from omg_core.runtime.quality import QualitySetting
 
     spec, _, backend = text.partition("/")
-    spec, _, interval = spec.partition("@")
-    spec, _, spacing = spec.partition(":")
-    name, _, steps = spec.rpartition("-")
-    sampler = SamplerConfig(
-        name=name,
-        steps=int(steps),
-        timestep_spacing=spacing or None,
-        guidance_interval=None if not interval else tuple(int(v) for v in interval.split("-")),
-    )
     if not backend:
         acceleration = AccelerationConfig()
     elif backend == "auto":
         acceleration = AccelerationConfig.auto()
     else:
         acceleration = candidate_acceleration(backend)
-    return QualitySetting(sampler=sampler, acceleration=acceleration)
+    return QualitySetting(sampler=parse_sampler(spec), acceleration=acceleration)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -114,7 +114,15 @@ def evaluate(
     ] = 100.0,
     seed: Annotated[int, typer.Option("--seed", help="Seeds the window sample and the generations.")] = 0,
     split: Annotated[str, typer.Option("--split", help="val | train | all")] = "val",
-    steps: Annotated[int, typer.Option("--steps", min=1, help="DDIM steps per generation.")] = 50,
+    steps: Annotated[
+        int | None, typer.Option("--steps", min=1, max=1000, help="Denoising steps per generation (default: the sampler's).")
+    ] = None,
+    sampler: Annotated[
+        str | None,
+        typer.Option(
+            "--sampler", help="NAME[-STEPS][:SPACING][@LOW-HIGH], e.g. ddim-10:official (default: the model's)."
+        ),
+    ] = None,
     samples_per_window: Annotated[
         int,
         typer.Option(
@@ -191,6 +199,7 @@ def evaluate(
         seed=seed,
         split=split,  # type: ignore[arg-type]
         steps=steps,
+        sampler=sampler,
         samples_per_window=samples_per_window,
         clip_x0=clip_x0,
         guidance=parsed_guidance,

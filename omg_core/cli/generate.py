@@ -211,7 +211,17 @@ def generate(
     seed: Annotated[
         int, typer.Option("--seed", min=0, max=2**64 - 1, help="Seed of the sampling noise (0 .. 2**64-1).")
     ] = 0,
-    steps: Annotated[int, typer.Option("--steps", min=1, max=1000, help="DDIM steps.")] = 50,
+    steps: Annotated[
+        int | None, typer.Option("--steps", min=1, max=1000, help="Denoising steps (default: the sampler's).")
+    ] = None,
+    sampler: Annotated[
+        str | None,
+        typer.Option(
+            "--sampler",
+            help="NAME[-STEPS][:SPACING][@LOW-HIGH]: ddim or dpmpp_2m, e.g. ddim-10:official, dpmpp_2m-10@0-700 "
+            "(CFG only at timesteps 0..700); default: the sampling profile's.",
+        ),
+    ] = None,
     execute_seconds: Annotated[
         float | None,
         typer.Option("--execute-seconds", min=1e-3, help="Replan after this much of each plan (default: whole plan)."),
@@ -256,7 +266,17 @@ def generate(
         ),
     ] = None,
     device: Annotated[str, typer.Option("--device", help="torch device (cpu, cuda, cuda:1).")] = "cpu",
-    bf16: Annotated[bool, typer.Option("--bf16", help="Run the denoiser steps in bfloat16.")] = False,
+    bf16: Annotated[bool, typer.Option("--bf16", help="Run the denoiser steps in bfloat16 (PyTorch backend).")] = False,
+    backend: Annotated[
+        str,
+        typer.Option(
+            "--backend",
+            help="auto (measured on this machine once, cached), torch or onnxruntime (exported into the cache).",
+        ),
+    ] = "auto",
+    int8: Annotated[
+        bool, typer.Option("--int8", help="int8 dynamic quantization of the denoiser (torch or onnxruntime backend).")
+    ] = False,
     dit_cache: Annotated[
         float | None,
         typer.Option("--dit-cache", min=0.0, help="Enable the DiT timestep cache with this threshold (e.g. 1.0)."),
@@ -321,12 +341,22 @@ def generate(
     if human_ref_fps is not None and human_ref is None:
         raise ConfigError("--human-ref-fps needs --human-ref")
 
+    from omg_core.diffusion.samplers import parse_sampler
+
+    if backend not in ("auto", "torch", "onnxruntime"):
+        raise ConfigError(f"--backend must be auto, torch or onnxruntime, got {backend!r}")
+    if bf16 and int8:
+        raise ConfigError("give --bf16 or --int8, not both")
+    if (bf16 or int8) and backend == "auto":
+        backend = "torch"  # an explicit precision is a PyTorch choice unless --backend onnxruntime says otherwise
     acceleration = AccelerationConfig(
-        precision="bf16" if bf16 else "fp32",
+        backend=backend,
+        precision="bf16" if bf16 else ("int8" if int8 else "fp32"),
         dit_cache=None if dit_cache is None else DiTCacheConfig(threshold=dit_cache),
     )
     pipe = OMG.from_pretrained(
-        model, device=device, acceleration=acceleration, robot=robot, onnx=onnx, sampling_profile=sampling_profile
+        model, device=device, acceleration=acceleration, robot=robot, onnx=onnx, sampling_profile=sampling_profile,
+        sampler=None if sampler is None else parse_sampler(sampler),
     )
     history_qpos = None
     if history is not None:
@@ -369,7 +399,8 @@ def generate(
         "conditions": motion.meta["conditions"],
         "guidance": motion.meta.get("guidance"),
         "seed": seed,
-        "steps": steps,
+        "steps": motion.meta.get("steps"),
+        "sampler": motion.meta.get("sampler"),
         "acceleration": motion.meta.get("acceleration"),
         "plans": motion.meta["plans"],
         "wall_seconds": motion.meta["wall_seconds"],

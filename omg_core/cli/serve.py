@@ -59,7 +59,17 @@ def serve(
         ),
     ] = None,
     text: Annotated[str | None, typer.Option("--text", help="Default prompt for requests without conditions.")] = None,
-    steps: Annotated[int, typer.Option("--steps", min=1, max=1000, help="DDIM steps per plan.")] = 50,
+    steps: Annotated[
+        int | None, typer.Option("--steps", min=1, max=1000, help="Denoising steps per plan (default: the sampler's).")
+    ] = None,
+    sampler: Annotated[
+        str | None,
+        typer.Option(
+            "--sampler",
+            help="NAME[-STEPS][:SPACING][@LOW-HIGH]: ddim or dpmpp_2m, e.g. ddim-10:official, dpmpp_2m-10@0-700 "
+            "(CFG only at timesteps 0..700); default: the sampling profile's.",
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of a session's plan 0 (plan k: seed + k).")] = 0,
     guidance: Annotated[
         str | None, typer.Option("--guidance", help="CFG: one scale (2.5) or per-modality scales (text=3,audio=1.5).")
@@ -132,7 +142,11 @@ def serve(
         raise ConfigError(f"--audio-type must be audio or feature, got {audio_type!r}")
     from omg_core.runtime.pipeline import OMG
 
-    pipe = OMG.from_pretrained(model, device=device, robot=robot)
+    from omg_core.diffusion.samplers import parse_sampler
+
+    pipe = OMG.from_pretrained(
+        model, device=device, robot=robot, sampler=None if sampler is None else parse_sampler(sampler)
+    )
     if mode == "offline-track":
         _offline_track(
             pipe,
@@ -242,7 +256,7 @@ def _offline_track(
     out: Path | None,
     seconds: float | None,
     seed: int,
-    steps: int,
+    steps: int | None,
     guidance: str | None,
     tracker: str,
     root_assist: float | None,

@@ -37,6 +37,7 @@ __all__ = [
     "Scheduler",
     "make_scheduler",
     "parse_guidance_interval",
+    "parse_sampler",
     "sampler_config",
 ]
 
@@ -125,6 +126,29 @@ def parse_guidance_interval(text: str | None) -> tuple[int, int] | None:
     if not 0 <= low <= high:
         raise ConfigError(f"guidance interval {text!r}: needs 0 <= LOW <= HIGH")
     return low, high
+
+
+def parse_sampler(text: str) -> SamplerConfig:
+    """``NAME[-STEPS][:SPACING][@LOW-HIGH]``, e.g. ``dpmpp_2m-10:official@0-700`` or ``ddim``."""
+    spec, _, interval = text.strip().partition("@")
+    spec, _, spacing = spec.partition(":")
+    name, dash, steps = spec.rpartition("-")
+    if not dash:
+        name, steps = spec, ""
+    if name not in SAMPLER_NAMES:
+        raise ConfigError(
+            f"sampler {text!r}: unknown sampler {name!r}; expected NAME[-STEPS][:SPACING][@LOW-HIGH] with NAME one of "
+            f"{', '.join(SAMPLER_NAMES)}"
+        )
+    try:
+        return SamplerConfig(
+            name=name,
+            steps=int(steps) if steps else _DEFAULT_STEPS[name],
+            timestep_spacing=spacing or None,
+            guidance_interval=parse_guidance_interval(interval.replace("-", ",")) if interval else None,
+        )
+    except ValueError as error:  # int() or pydantic
+        raise ConfigError(f"sampler {text!r}: {error}") from error
 
 
 def sampler_config(

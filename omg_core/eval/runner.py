@@ -53,9 +53,10 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from omg_core._version import __version__
+from omg_core.diffusion.samplers import parse_sampler
 from omg_core.errors import ConfigError, MotionFormatError
 from omg_core.eval import metrics as shared
 from omg_core.eval.proxy_devices import G1_PROXY_DEVICE_FRAMES, proxy_device_poses
@@ -115,7 +116,10 @@ class EvalConfig(BaseModel):
     num_samples: int | None = Field(None, ge=2, description="windows to evaluate (None: the paper's count)")
     seed: int = Field(0, description="seeds the window sample and, as seed + i, the generation of sample i")
     split: Literal["val", "train", "all"] = "val"
-    steps: int = Field(50, ge=1, description="DDIM steps per generation")
+    steps: int | None = Field(None, ge=1, le=1000, description="Denoising steps per generation (None: the sampler's)")
+    sampler: str | None = Field(
+        None, description="Sampler, NAME[-STEPS][:SPACING][@LOW-HIGH] (e.g. ddim-10:official; None: the model's default)"
+    )
     samples_per_window: int = Field(
         1, ge=1, le=64, description="window tasks: draws per window; K > 1 adds the best-of-K, mean-of-K and APD "
         "columns (every other column stays on the first draw)"
@@ -141,6 +145,16 @@ class EvalConfig(BaseModel):
         0.5, gt=0.0, description="rollout task: seconds kept of each 2 s plan before replanning"
     )
     upright: UprightCriteria = Field(default_factory=UprightCriteria, description="rollout task: upright thresholds")
+
+    @field_validator("sampler")
+    @classmethod
+    def _check_sampler(cls, value: str | None) -> str | None:
+        if value is not None:
+            try:
+                parse_sampler(value)
+            except ConfigError as exc:
+                raise ValueError(str(exc)) from None
+        return value
 
     @property
     def samples_wanted(self) -> int:
@@ -906,6 +920,7 @@ def _generate(
                 seconds=frames / fps,
                 seed=config.seed + sample.index + draw * count,
                 steps=config.steps,
+                sampler=None if config.sampler is None else parse_sampler(config.sampler),
                 guidance=config.guidance if inputs else None,
                 execute_seconds=config.execute_seconds if rollout else None,
                 clip_x0=config.clip_x0,

@@ -543,7 +543,7 @@ def generate_timeline(
     seconds: float | None = None,
     history: Any = None,
     seed: int = 0,
-    steps: int = 50,
+    steps: int | None = None,
     guidance: Any = None,
     execute_seconds: float | None = None,
     description: Any = None,
@@ -587,7 +587,7 @@ def generate_timeline(
         "model": pipe.describe(),
         "conditions": timeline.describe() if description is None else description,
         "seed": int(seed),
-        "steps": int(steps),
+        "steps": pipe.resolve_sampler(stream_options.get("sampler"), steps=steps).steps,
         "seconds": float(total),
         "fps": fps,
         "plans": [

@@ -33,7 +33,7 @@ class ServeConfig(BaseModel):
 
     mode: Literal["sync", "async"] = Field("sync", description="sync: plan every request; async: plan ahead")
     bind: str = Field(DEFAULT_BIND, description="ZeroMQ endpoint; loopback unless you bind elsewhere")
-    steps: int = Field(50, ge=1, le=1000, description="DDIM steps per plan")
+    steps: int | None = Field(None, ge=1, le=1000, description="denoising steps per plan (None: the sampler's)")
     seed: int = Field(0, description="seed of plan 0 of a session; plan k uses seed + k")
     guidance: str | float | None = Field(None, description="CFG: a scale or 'text=3,audio=1.5' (None: model's)")
     tracker_fps: float = Field(50.0, gt=0, description="tracker frame rate when a request's metadata omits it")
@@ -97,9 +97,9 @@ class Planner(Protocol):
 class PipelinePlanner:
     """Plans with an :class:`~omg_core.OMG` pipeline: one ``pipe.stream`` step of a full horizon."""
 
-    def __init__(self, pipe: Any, *, steps: int = 50, guidance: Any = None) -> None:
+    def __init__(self, pipe: Any, *, steps: int | None = None, guidance: Any = None) -> None:
         self.pipe = pipe
-        self.steps = int(steps)
+        self.steps = None if steps is None else int(steps)
         self.guidance = guidance
         self.fps = float(pipe.fps)
         self.history_len = int(pipe.history_len)
