@@ -123,3 +123,44 @@ def test_bench_reports_every_row_against_the_naive_one(capsys):
 def test_bench_rejects_unknown_rows(capsys):
     code = main(["bench", "--preset", "tiny", "--rows", "warp_drive"])
     assert code == 2 and "unknown bench rows ['warp_drive']" in capsys.readouterr().err
+
+
+def test_generate_with_a_few_step_sampler_and_int8(run_dir, tmp_path, capsys):
+    out = tmp_path / "fast.npz"
+    summary = _run_json(capsys, [
+        "generate", "--model", str(run_dir), "--out", str(out), "--input", "tag=walk", "--guidance", "2.5",
+        "--seconds", "0.5", "--sampler", "dpmpp_2m-4:official@0-700", "--int8", "--json",
+    ])
+    assert summary["steps"] == 4 and summary["sampler"]["name"] == "dpmpp_2m"
+    assert summary["sampler"]["guidance_interval"] == [0, 700] and "int8" in summary["acceleration"]
+    assert summary["plans"][0]["nfe"] == 3 * 2 + 1  # CFG (2 branches) at 666, 333 and 0; 999 runs one branch
+    assert load_motion(out).meta["sampler"]["timestep_spacing"] == "official"
+    code = main(["generate", "--model", str(run_dir), "--out", str(out), "--sampler", "euler-4"])
+    assert code != 0 and "unknown sampler 'euler'" in capsys.readouterr().err
+    code = main(["generate", "--model", str(run_dir), "--out", str(out), "--bf16", "--int8"])
+    assert code != 0 and "--bf16 or --int8" in capsys.readouterr().err
+
+
+def test_bench_marks_the_auto_choice_and_times_sampler_rows(capsys):
+    report = BenchReport.model_validate(_run_json(capsys, [
+        "bench", "--preset", "tiny", "--steps", "4", "--repeats", "1", "--warmup", "0", "--threads", "1",
+        "--rows", "context_cache,int8,auto", "--samplers", "dpmpp_2m-4,ddim-4:official@0-500", "--json",
+    ]))
+    names = [row.name for row in report.rows]
+    assert names == ["eager", "context_cache", "int8", "auto", "sampler:dpmpp_2m-4", "sampler:ddim-4:official@0-500"]
+    rows = {row.name: row for row in report.rows}
+    assert report.auto is not None and report.auto.chosen == "torch-fp32"  # OMG_AUTOTUNE=0 in the tests
+    assert rows["auto"].auto and rows["context_cache"].auto and not rows["int8"].auto and not rows["eager"].auto
+    assert rows["auto"].max_abs_dev < 1e-4  # fp32 eager with the exact accelerations
+    assert rows["sampler:dpmpp_2m-4"].nfe == 8 and rows["sampler:ddim-4:official@0-500"].nfe == 6
+    table = format_report(report)
+    assert "<- auto" in table and "auto: torch-fp32" in table
+    code = main(["bench", "--preset", "tiny", "--data", "somewhere"])
+    assert code != 0 and "needs a trained model" in capsys.readouterr().err
+
+
+def test_doctor_reports_the_machine_and_cached_decisions(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("OMG_CACHE_DIR", str(tmp_path))
+    payload = _run_json(capsys, ["doctor", "--json"])
+    assert payload["machine"]["torch"] and payload["cache"].startswith(str(tmp_path)) and payload["cached"] == []
+    assert isinstance(payload["machine"]["kernel_flags"], list)

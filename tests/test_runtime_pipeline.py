@@ -77,7 +77,9 @@ def test_generate_returns_world_frame_qpos_features_and_meta(pipe, music, tmp_pa
                                                                                           "constant": 2.0}}
     assert meta["seed"] == 3 and meta["steps"] == STEPS and meta["history"] == "stand_qpos"
     assert meta["model"]["source"] == str(pipe.source) and meta["model"]["modalities"] == ["audio", "tag", "constant"]
-    assert meta["plans"][0]["nfe"] == 3 * STEPS  # null + audio + tag branches
+    # null + audio + tag branches, except at t = 999 (round(k·999/(n−1))): the default sampler guides below 700
+    assert meta["sampler"]["guidance_interval"] == [0, 700] and meta["sampler"]["timestep_spacing"] == "official"
+    assert meta["plans"][0]["nfe"] == 3 * (STEPS - 1) + 1
     np.testing.assert_allclose(motion.anchors[0], G1.load().stand_qpos, atol=1e-6)  # default history: standing
 
     written = motion.save(tmp_path / "motion.npz")

@@ -61,6 +61,7 @@ COMMAND_MODULES: list[str] = [
     "omg_core.cli.official",
     "omg_core.cli.eval",
     "omg_core.cli.serve",
+    "omg_core.cli.doctor",
 ]
 
 

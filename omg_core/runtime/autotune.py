@@ -10,8 +10,12 @@ a machine the tuner
 2. times one CFG-batched denoiser call of each, interleaved round by round so that a burst of load on a
    shared host hits every candidate alike (median per candidate; a candidate already 3x slower than
    fp32 after its first round is dropped),
-3. measures each candidate's x0 prediction against PyTorch fp32 on the same inputs at several noise
-   levels (max |Δ| and relative RMS, in the model's normalized units),
+3. measures each candidate against PyTorch fp32 on the same inputs: one x0 prediction at several noise
+   levels (max |Δ| and relative RMS, in the model's normalized units, reported), and a whole 10-step
+   sampling chain from the same noise, whose output must stay within ``tolerance_rel_rms`` of fp32's and
+   must not be jerkier than fp32's by more than ``tolerance_jerk`` (RMS of the third difference over
+   frames). The second bound is the one that matters for motion: quantization noise is high-frequency,
+   and on the shipped model int8 passed a 2 % per-call bound yet made the motion 3-4x jerkier,
 4. keeps the fastest candidate within the accuracy bound that beats fp32 eager by at least
    ``margin``; otherwise fp32 eager (:func:`choose`). fp32 eager is always measured and always
    eligible, so the choice is never slower than it *in the measured table*.
@@ -43,7 +47,8 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from omg_core._version import __version__
-from omg_core.diffusion.guidance import HISTORY_KEY
+from omg_core.diffusion.guidance import HISTORY_KEY, Guidance
+from omg_core.diffusion.scheduler import DDIMScheduler
 from omg_core.errors import ConfigError
 from omg_core.model.conditioning import Condition
 from omg_core.model.denoiser import OMGDenoiser
@@ -85,7 +90,7 @@ _KERNEL_FLAGS = (
     "avx_vnni", "amx_tile", "amx_bf16", "amx_int8", "asimd", "asimddp", "bf16", "i8mm", "sve", "sve2",
 )
 _FORMAT = "omg-auto-decision"
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2
 
 
 class TuneConfig(BaseModel):
@@ -97,11 +102,12 @@ class TuneConfig(BaseModel):
     calls: int = Field(2, ge=1, le=100, description="Denoiser calls per candidate and round.")
     warmup: int = Field(2, ge=0, le=100, description="Untimed calls per candidate before timing.")
     branches: int = Field(2, ge=1, le=8, description="CFG branches batched per call (2: the null and the conditional).")
-    tolerance_max_abs: float = Field(
-        0.1, gt=0, description="Largest |Δ| of one x0 prediction from fp32 (normalized units) a candidate may have."
-    )
+    chain_steps: int = Field(10, ge=1, le=100, description="DDIM steps of the accuracy chain (official timesteps).")
     tolerance_rel_rms: float = Field(
-        0.02, gt=0, description="Largest RMS(Δ) / RMS(fp32 x0) a candidate may have."
+        0.05, gt=0, description="Largest RMS(Δ) / RMS(fp32) of the chain's output a candidate may have."
+    )
+    tolerance_jerk: float = Field(
+        0.05, ge=0, description="Largest relative increase of the chain output's frame jerk over fp32's."
     )
     margin: float = Field(0.05, ge=0, lt=1, description="A candidate must be this much faster than fp32 to be chosen.")
     prune_factor: float = Field(3.0, gt=1, description="Stop timing a candidate this much slower than fp32.")
@@ -119,8 +125,10 @@ class CandidateResult(BaseModel):
     ms_per_call: float | None = Field(None, description="Median over the timed rounds.")
     ms_per_call_min: float | None = None
     rounds: int = 0
-    max_abs_dev: float | None = None
-    rel_rms_dev: float | None = None
+    max_abs_dev: float | None = Field(None, description="One x0 prediction: largest |Δ| from fp32.")
+    rel_rms_dev: float | None = Field(None, description="One x0 prediction: RMS(Δ) / RMS(fp32).")
+    sample_rel_rms: float | None = Field(None, description="The chain's output: RMS(Δ) / RMS(fp32).")
+    sample_jerk_ratio: float | None = Field(None, description="The chain output's frame jerk / fp32's.")
     within_bound: bool | None = None
     setup_s: float | None = Field(None, description="Building the backend: copy, quantization, ONNX export.")
 
@@ -330,6 +338,7 @@ def tune(
     samplers: dict[str, GuidedSampler] = {}
     contexts: dict[str, Any] = {}
     reference_out: list[torch.Tensor] = []
+    reference_chain = torch.zeros(())
     for name in names:
         acceleration = candidate_acceleration(name, base)
         row = CandidateResult(name=name, acceleration=acceleration.describe())
@@ -344,6 +353,13 @@ def tune(
                     sampler._denoise(x_t, torch.full((config.branches,), t, device=device), prepared, None)
                     for t in probe_steps
                 ]
+            chain = sampler.sample(
+                conditions,
+                guidance=Guidance.none(),
+                num_inference_steps=config.chain_steps,
+                x_T=x_t,
+                scheduler=DDIMScheduler(timestep_spacing="official"),
+            ).x0
         except Exception as exc:  # a backend that cannot run here is reported, not fatal
             if not _expected_failure(exc):
                 raise
@@ -352,13 +368,18 @@ def tune(
             continue
         row.setup_s = time.perf_counter() - start
         if name == REFERENCE:
-            reference_out = [out.float() for out in outputs]
+            reference_out, reference_chain = [out.float() for out in outputs], chain
         deltas = [(out.float() - ref) for out, ref in zip(outputs, reference_out, strict=True)]
         row.max_abs_dev = max(float(d.abs().max()) for d in deltas)
-        rms_ref = max(float(torch.sqrt((ref**2).mean())) for ref in reference_out)
-        row.rel_rms_dev = max(float(torch.sqrt((d**2).mean())) for d in deltas) / max(rms_ref, 1e-12)
+        rms_ref = max(_rms(ref) for ref in reference_out)
+        row.rel_rms_dev = max(_rms(d) for d in deltas) / max(rms_ref, 1e-12)
+        row.sample_rel_rms = _rms(chain - reference_chain) / max(_rms(reference_chain), 1e-12)
+        jerk_ref = _rms(torch.diff(reference_chain, n=3, dim=1)) if reference_chain.shape[1] > 3 else 0.0
+        row.sample_jerk_ratio = (
+            _rms(torch.diff(chain, n=3, dim=1)) / jerk_ref if jerk_ref > 0 else 1.0
+        )  # [B,H,F]: third difference over the H frames
         row.within_bound = (
-            row.max_abs_dev <= config.tolerance_max_abs and row.rel_rms_dev <= config.tolerance_rel_rms
+            row.sample_rel_rms <= config.tolerance_rel_rms and row.sample_jerk_ratio <= 1.0 + config.tolerance_jerk
         )
         samplers[name], contexts[name] = sampler, prepared
 
@@ -393,6 +414,10 @@ def tune(
             row.ms_per_call_min = 1e3 * min(values)
             row.rounds = len(values)
     return [results[name] for name in names], samplers
+
+
+def _rms(tensor: torch.Tensor) -> float:
+    return float(torch.sqrt((tensor.float() ** 2).mean()))
 
 
 def _expected_failure(exc: BaseException) -> bool:

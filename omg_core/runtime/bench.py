@@ -644,12 +644,15 @@ def format_decision(decision: AutoDecision) -> list[str]:
             "n/a" if row.ms_per_call is None else f"{row.ms_per_call:.2f}",
             "" if row.max_abs_dev is None else f"{row.max_abs_dev:.1e}",
             "" if row.rel_rms_dev is None else f"{row.rel_rms_dev:.1e}",
+            "" if row.sample_rel_rms is None else f"{row.sample_rel_rms:.1e}",
+            "" if row.sample_jerk_ratio is None else f"{row.sample_jerk_ratio:.2f}",
             "" if row.within_bound is None else ("yes" if row.within_bound else "no"),
             row.note or "",
         ]
         for row in decision.results
     ]
-    return ["", *_table(["candidate (one CFG call)", "ms", "max |Δ|", "rel RMS", "in bound", "note"], body)]
+    header = ["candidate (one CFG call)", "ms", "max |Δ|", "rel RMS", "sample rel RMS", "sample jerk", "in bound", "note"]
+    return ["", *_table(header, body)]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

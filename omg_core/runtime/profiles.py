@@ -1,6 +1,7 @@
 """Sampling profiles: what generation does by default for a checkpoint (``config.json: sampling_profile``).
 
-``omg`` is ours: DDIM on diffusers' leading timesteps, every step's x0 kept in the training data's
+``omg`` is ours: 10-step DDIM on the official timestep rule with CFG below t = 700 (chosen by measured
+quality, docs/runtime.md; ``steps=N`` keeps that rule and interval, ``sampler=`` picks another), every step's x0 kept in the training data's
 range when the normalizer knows it, seam blending and temporal ensembling of overlapping plans, the
 checkpoint's recommended guidance, and the paper's guidance defaults (one global scale for a lone
 modality). ``official`` is the release's ``MotionGenerator.generate``: timesteps ``round(k·999/49)`` and
@@ -37,7 +38,7 @@ class SamplingProfile:
     lone_modality_global: bool  # a lone modality without scales gets the global 2.5, else per-modality defaults
     timestep_spacing: TimestepSpacing
     discard_step_noise: bool  # consume steps - 1 draws per plan after x_T, as the release's sampler does
-    sampler: SamplerConfig = SamplerConfig()  # the default sampler (name, steps, guidance interval)
+    sampler: SamplerConfig = SamplerConfig()  # the default sampler (name, steps, spacing, guidance interval)
 
 
 PROFILES: dict[str, SamplingProfile] = {
@@ -50,6 +51,10 @@ PROFILES: dict[str, SamplingProfile] = {
         lone_modality_global=True,
         timestep_spacing="leading",
         discard_step_noise=False,
+        # Chosen by the held-out quality table of docs/runtime.md ("Few-step sampling"): 10 DDIM steps on the
+        # official timestep rule stayed within 5 % of 50-step DDIM on GT MPJPE, jerk and foot sliding (DPM-Solver++
+        # did not on foot sliding), and CFG only below t = 700 kept that while skipping 3 of 10 null branches.
+        sampler=SamplerConfig(name="ddim", steps=10, timestep_spacing="official", guidance_interval=(0, 700)),
     ),
     "official": SamplingProfile(
         "official",
