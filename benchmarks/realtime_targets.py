@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import subprocess
 import sys
 import time
@@ -166,7 +165,7 @@ def _peak_rss_mb() -> float:
 
 def _rss_child(args: argparse.Namespace) -> dict[str, Any]:
     """One (model, path) in this process: peak RSS after imports, after loading, after one plan."""
-    import omg_core.runtime.pipeline  # noqa: F401 - the imports every plan needs
+    import omg_core.runtime.pipeline  # noqa: F401 - the imports every plan needs (counted in import_mb)
 
     after_import = _peak_rss_mb()
     plan_args = argparse.Namespace(

@@ -72,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         args.data,
         settings,
         windows=args.windows,
+        seed_spread=True,
         progress=None if args.json else lambda message: print(message, file=sys.stderr),
     )
     result = {
@@ -80,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         "windows": rows[0].windows,
         "machine": machine_info().model_dump(),
         "real": real_reference(pipe, args.data, args.windows),
+        "seed_spread_mm": rows[0].seed_spread_mm,
         "rows": [row.model_dump() for row in rows],
     }
     if args.out is not None:
@@ -87,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
+    print(f"reference with other seeds: {rows[0].seed_spread_mm:.1f} mm from its own motions (sampling variety)")
     header = f"{'setting':34s} {'NFE':>5s} {'plan ms':>8s} {'p95':>6s} {'GT MPJPE':>9s} {'jerk x':>7s} " \
              f"{'c-slide':>8s} {'to ref mm':>9s} within 5 %"
     print(header)

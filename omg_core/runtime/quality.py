@@ -64,6 +64,10 @@ class QualityRow(BaseModel):
     c_slide: float | None
     ref_mpjpe_mm: float | None = Field(None, description="MPJPE to the reference setting's motions (same seeds).")
     ref_max_abs_dev: float | None = None
+    seed_spread_mm: float | None = Field(
+        None, description="Reference row only: MPJPE between its motions and its own with other seeds (the scale "
+        "of sampling variety the distance to the reference compares with)."
+    )
     within: dict[str, bool] = Field(default_factory=dict)
 
 
@@ -78,8 +82,8 @@ def within_tolerance(row: QualityRow, reference: QualityRow, tolerance: float = 
         value, base = getattr(row, key), getattr(reference, key)
         if value is None or base is None:
             continue
-        if key == "jerk_ratio":  # closer to real motion's jerk (ratio 1) is better, in either direction
-            result[key] = abs(math.log(max(value, 1e-12))) <= abs(math.log(max(base, 1e-12))) + math.log1p(tolerance)
+        if key == "jerk_ratio":  # real motion's jerk (ratio 1) is the target: at most `tolerance` farther from it
+            result[key] = abs(value - 1.0) <= abs(base - 1.0) + tolerance
         else:
             result[key] = value <= (1.0 + tolerance) * base
     return result
@@ -93,6 +97,7 @@ def sampling_quality(
     reference: str | None = None,
     windows: int = 32,
     tolerance: float = 0.05,
+    seed_spread: bool = False,
     progress: Callable[[str], None] | None = None,
 ) -> list[QualityRow]:
     """One :class:`QualityRow` per setting (``reference``: the setting the others are compared with, default
@@ -131,7 +136,10 @@ def sampling_quality(
     real_jerk = shared.jerk(real_bodies, pipe.fps)
     rows: list[QualityRow] = []
     reference_motion: tuple[np.ndarray, np.ndarray] | None = None
-    for name in names:
+    runs = [(name, 0) for name in names]
+    if seed_spread:
+        runs.insert(1, (reference, 100_000))  # the reference again with other seeds
+    for name, seed_offset in runs:
         setting = settings[name]
         generated, normalized, latencies, nfes = [], [], [], []
         # One untimed plan first: the first one loads encoders and builds the backend (tuning, export).
@@ -145,7 +153,7 @@ def sampling_quality(
             motion = pipe.generate(
                 history=qpos_windows[i, :history_len],
                 seconds=seconds,
-                seed=i,
+                seed=i + seed_offset,
                 sampler=setting.sampler,
                 acceleration=setting.acceleration,
                 guidance=setting.guidance,
@@ -159,6 +167,11 @@ def sampling_quality(
         qpos = np.stack(generated)  # (N, T, 36)
         features = np.stack(normalized)
         gen_bodies = bodies(qpos)
+        if seed_offset:
+            assert reference_motion is not None and rows
+            rows[0].seed_spread_mm = shared.mpjpe(gen_bodies, reference_motion[0])
+            say(f"{name} with other seeds: {rows[0].seed_spread_mm:.1f} mm from the reference's motions")
+            continue
         row = QualityRow(
             name=name,
             sampler=setting.sampler.describe(),
