@@ -168,6 +168,9 @@ def serve(
     from omg_core.serve.planner import PipelinePlanner, ServeConfig
     from omg_core.serve.server import PlanServer
 
+    # Resolve AccelerationConfig.auto() before the first request: its one-time tuning must not eat a deadline.
+    backend = pipe.sampler().describe()
+
     from pydantic import ValidationError
 
     try:
@@ -194,7 +197,8 @@ def serve(
     server = PlanServer(PipelinePlanner(pipe, steps=steps, guidance=guidance), config, on_plan=_echo_plan if verbose else None)
     server.start()
     typer.echo(
-        f"omg serve: {mode} planner on {server.endpoint} ({pipe.source}; modalities: {', '.join(pipe.modalities) or 'none'})"
+        f"omg serve: {mode} planner on {server.endpoint} ({pipe.source}; modalities: {', '.join(pipe.modalities) or 'none'}; "
+        f"{pipe.sampler_defaults.describe()} on {backend})"
     )
     stop = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set()) if threading.current_thread() is threading.main_thread() else None
