@@ -21,6 +21,7 @@ import os
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -30,7 +31,7 @@ if TYPE_CHECKING:
     from omg_core.plugins.manager import PluginInfo
     from omg_core.plugins.spec import ModalityConfig, ModalitySpec, MotionWindow
 
-__all__ = ["check_modality", "example_motion_window", "registered_modality", "registered_plugin"]
+__all__ = ["check_modality", "example_motion_window", "registered_modality", "registered_plugin", "throwaway_venv"]
 
 # Seed of the parameter perturbation and the fresh rebuild used by the state_dict round trip.
 _PERTURB_SEED = 1234
@@ -441,3 +442,31 @@ def registered_modality(spec: ModalitySpec, *, plugin_name: str | None = None) -
     name = plugin_name if plugin_name is not None else f"in-process-{getattr(spec, 'name', type(spec).__name__)}"
     with registered_plugin(_SingleModalityPlugin(), name=name):
         yield spec
+
+
+def throwaway_venv(path: str | os.PathLike[str]) -> Path:
+    """Create a venv at ``path`` that sees the *running* environment's packages; return its python.
+
+    For tests that ``pip install`` a package (a plugin, the repository) without touching the test
+    environment: the venv has no pip of its own (``python -m pip`` comes from the running environment,
+    offline and fast) and its own site-packages come first, so what is installed into it wins. A plain
+    ``--system-site-packages`` venv would see the *base* interpreter's packages instead, which is wrong
+    when the tests themselves run inside a virtualenv.
+    """
+    import subprocess
+    import sys
+
+    root = Path(path)
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(root)], check=True, timeout=120)
+    python = root / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
+    query = "import sysconfig; print(sysconfig.get_paths()['purelib'])"
+    child_site = Path(subprocess.run([str(python), "-c", query], capture_output=True, text=True, check=True,
+                                     timeout=60).stdout.strip())
+    # Every site directory the running interpreter sees, in its order (venv, base when the venv has
+    # system site packages, user site). addsitedir, not a bare path: their .pth files (editable installs)
+    # must run too. The file sorts after the venv's own .pth files, so the venv's installs come first.
+    parents = [entry for entry in dict.fromkeys(sys.path) if entry and Path(entry).name in ("site-packages", "dist-packages")
+               and Path(entry).is_dir()]
+    lines = [f"import site; site.addsitedir({entry!r})" for entry in parents]
+    (child_site / "zz-omg-running-environment.pth").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return python

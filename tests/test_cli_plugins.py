@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from omg_core.cli.main import app, main
 from omg_core.plugins import ALLOW_ENV, DENY_ENV, STRICT_ENV, reset_plugins
-from omg_core.testing import registered_plugin
+from omg_core.testing import registered_plugin, throwaway_venv
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 FIXTURE_DIR = REPO_ROOT / "tests" / "fixtures" / "plugins"
@@ -86,7 +86,8 @@ def test_json_lists_in_process_modalities(monkeypatch):
         "input_dim": 3,
         "dropout": 0.25,
         "guidance_scale": 2.0,
-        "config": {"kind": "constant", "dropout": 0.25, "guidance_scale": 2.0, "dim": 3, "encoder_dim": 16},
+        "config": {"kind": "constant", "dropout": 0.25, "guidance_scale": 2.0, "dim": 3, "encoder_dim": 16,
+                   "solo_guidance_scale": None},
     }
     assert (tag["name"], tag["interface"], tag["input_dim"], tag["dropout"], tag["guidance_scale"]) == (
         "tag",
@@ -166,8 +167,7 @@ def test_real_pip_installed_plugins_in_a_venv(tmp_path):
     }
     env.update(PIP_NO_INDEX="1", PIP_DISABLE_PIP_VERSION_CHECK="1", PYTHONDONTWRITEBYTECODE="1")
     # No pip of its own: the system pip (and its setuptools) install into the venv, offline and fast.
-    _run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], env)
-    python = str(venv / "bin" / "python")
+    python = str(throwaway_venv(venv))
     # Build from copies: setuptools writes build/ and *.egg-info next to the sources.
     sources = [
         shutil.copytree(FIXTURE_DIR / package, tmp_path / "src" / package, ignore=_BUILD_LEFTOVERS)

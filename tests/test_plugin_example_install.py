@@ -1,6 +1,6 @@
 """plugins_example/omg-waypoint really installs as a separate package and OMG finds it through its entry point.
 
-Installed into a throwaway venv (``--system-site-packages`` sees the editable omg and torch), never
+Installed into a throwaway venv (`omg_core.testing.throwaway_venv`: it sees the running environment's omg and torch), never
 into the test environment: other tests count the first-party plugins.
 """
 
@@ -13,6 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from omg_core.testing import throwaway_venv
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = REPO_ROOT / "plugins_example" / "omg-waypoint"
 
@@ -21,8 +23,7 @@ def test_pip_install_makes_omg_plugins_list_show_waypoint(tmp_path):
     # a copy: building in place would leave build/ and *.egg-info in the repository
     source = shutil.copytree(PACKAGE, tmp_path / "omg-waypoint", ignore=shutil.ignore_patterns("__pycache__", "build"))
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], check=True, timeout=120)
-    python = venv / "bin" / "python"
+    python = throwaway_venv(venv)  # sees the running environment's packages, installs into its own
     env = {**os.environ, "PIP_NO_INDEX": "1", "PIP_DISABLE_PIP_VERSION_CHECK": "1", "HF_HUB_OFFLINE": "1"}
     env.pop("OMG_PLUGINS", None)
     env.pop("OMG_DISABLE_PLUGINS", None)

@@ -1,8 +1,8 @@
 """Every command in README.md runs, as written, in a throwaway copy of the repository.
 
 The copy sits next to a ``shared`` link (so ``../shared/data`` resolves as in a
-real checkout) and gets its own venv (``--system-site-packages``: torch and the
-dependencies come from this environment; pip runs offline, without build
+real checkout) and gets its own venv (`omg_core.testing.throwaway_venv`: torch and the
+dependencies come from the environment running the tests; pip runs offline, without build
 isolation or dependency resolution, since nothing may be downloaded in tests).
 ``pip install`` segments install into that venv, never into the test
 environment; ``omg`` segments run with the venv's ``omg``; the Python block runs
@@ -22,6 +22,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from omg_core.testing import throwaway_venv
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 README = REPO_ROOT / "README.md"
@@ -77,8 +79,7 @@ def sandbox(tmp_path_factory):
     (root / "shared").symlink_to(shared)
     repo = Path(shutil.copytree(REPO_ROOT, root / "omg", ignore=_copy_ignore, symlinks=True))
     venv = root / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)],
-                   check=True, timeout=120)
+    throwaway_venv(venv)  # sees the running environment's packages, installs into its own
     env = {**os.environ, "PIP_NO_INDEX": "1", "PIP_DISABLE_PIP_VERSION_CHECK": "1", "HF_HUB_OFFLINE": "1",
            "TRANSFORMERS_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1",
            "PATH": f"{venv / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}", "VIRTUAL_ENV": str(venv)}

@@ -38,7 +38,7 @@ def test_serve_process_answers_and_stops_on_sigterm(serve_pipe):
     process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         with PlanClient(f"tcp://127.0.0.1:{port}", timeout_s=5) as client:
-            deadline = time.monotonic() + 90
+            deadline = time.monotonic() + 240  # a cold start (torch import, model load) on a loaded 2-core host
             plan = None
             while plan is None and time.monotonic() < deadline and process.poll() is None:
                 try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import threading
 import time
 
 import numpy as np
@@ -269,16 +270,29 @@ def test_condition_sequence_metadata_and_server_default(planner, serve_pipe, tmp
 
 def test_sync_drops_requests_their_session_has_superseded(planner, serve_pipe):
     slow = SlowPlanner(planner, 0.5)
+    started = threading.Event()
+
+    class _Signalling:  # the SlowPlanner, telling the test when a plan has begun (no sleeps: the host may be loaded)
+        def __getattr__(self, name):
+            return getattr(slow, name)
+
+        def plan(self, *args, **kwargs):
+            started.set()
+            return slow.plan(*args, **kwargs)
+
     history = stand_history(serve_pipe)
     meta = {"condition_session_id": "retrying"}
-    with running_server(slow) as server:
+    with running_server(_Signalling()) as server:
         sockets = [_raw_socket(server.endpoint) for _ in range(3)]
         try:
             for index, socket in enumerate(sockets):  # a client that retried twice (new connection each time)
                 request = RobotStateRequest(history, history_fps=30, tracker_frame=index, metadata=meta,
                                             request_id=f"try-{index}")
                 socket.send_multipart(list(request.to_message()))
-                time.sleep(0.05)
+                if index == 0:
+                    assert started.wait(30), "the first request was never planned"
+                else:
+                    time.sleep(0.05)  # the second is queued behind the first before the third arrives
             replies = [decode_message(*socket.recv_multipart()) for socket in sockets]
         finally:
             for socket in sockets:
