@@ -166,6 +166,26 @@ def test_save_load_round_trip_identical_outputs(plugin, tmp_path):
         assert torch.equal(again(x_t, t, conditions), loaded(x_t, t, conditions))
 
 
+def test_half_precision_storage_halves_the_file_and_loads_as_fp32(plugin, tmp_path):
+    torch.manual_seed(0)
+    model = _trained_like(OMGDenoiser("tiny", ["constant", "tag"]))
+    full = save_pretrained(model, tmp_path / "fp32")
+    half = save_pretrained(model, tmp_path / "fp16", weights_dtype="float16")
+    size = {path: (path / "model.safetensors").stat().st_size for path in (full, half)}
+    assert size[half] < 0.55 * size[full]
+    loaded, _, _ = load_pretrained(half)
+    assert all(p.dtype == torch.float32 for p in loaded.parameters())
+    for key, value in model.state_dict().items():
+        if value.is_floating_point():  # exactly the float16 rounding of the weight, nothing else
+            assert torch.equal(loaded.state_dict()[key], value.half().float()), key
+    x_t, t, conditions = _inputs()
+    with torch.no_grad():
+        reference, out = model(x_t, t, conditions), loaded(x_t, t, conditions)
+    assert not torch.equal(reference, out) and torch.allclose(reference, out, atol=1e-2)
+    with pytest.raises(ValueError, match="weights_dtype"):
+        save_pretrained(model, tmp_path / "bad", weights_dtype="int8")
+
+
 def test_save_is_atomic_and_replaces_previous(plugin, tmp_path):
     model = OMGDenoiser("tiny", ["constant"])
     target = save_pretrained(model, tmp_path / "run")

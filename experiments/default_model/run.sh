@@ -22,16 +22,18 @@ fi
 #    to real music (the audio proxy, audio_proxy.py; held-out clips hear music no training clip hears).
 python "$HERE/build_dataset.py" "$WORK"          # -> WORK/dataset, WORK/audio-proxy.json
 
-# 2. add audio: zero-init audio encoder + FiLM adapter on the v1 model, every weight trained, openings oversampled
+# 2. add audio: zero-init audio encoder + FiLM adapter on the v1 model, every weight trained, openings oversampled.
+#    (The shipped run began with --steps 1500 and was resumed at its step-250 checkpoint with --steps 750, the
+#    cosine schedule re-planned from there, to fit the session's time; a rerun of this line plans 750 from the start.)
 python "$HERE/openings.py" --modality audio --base "$WORK/base-v1" --data "$WORK/dataset" --out "$WORK/audio-run" \
-    --steps 1500 --threads 1 --precision fp32
+    --steps 750 --threads 1 --precision fp32
 # 3. add pico (derived from each window's motion: the devices a G1 would wear), dropped half the time so that the
 #    other modalities keep training without it
 python "$HERE/openings.py" --modality pico --modality-config '{"dropout": 0.5}' --base "$WORK/audio-run" \
-    --data "$WORK/dataset" --out "$WORK/pico-run" --steps 1000 --threads 1 --precision fp32
+    --data "$WORK/dataset" --out "$WORK/pico-run" --steps 500 --threads 1 --precision fp32
 
 # 4. stage it (recommended guidance text 1.0, as v1: 2.5 drifts in long text rollouts; x0 clipped to the data range)
-python "$HERE/ship.py" "$WORK/pico-run" --guidance text=1.0 --data "$WORK/dataset" --dest "$WORK/v2-ship"
+python "$HERE/ship.py" "$WORK/pico-run" --guidance text=1.0 --data "$WORK/dataset" --weights-dtype float16 --dest "$WORK/v2-ship"
 M="$WORK/v2-ship"; D="$WORK/dataset"
 # 5. evaluate on the held-out clips (val split), exactly as omg generate runs it
 $OMG eval --model "$M" --data "$D" --task human_ref --num-samples 64 --no-sim --out "$WORK/ev-hr" --json > "$WORK/ev-hr.json"
@@ -47,12 +49,12 @@ $OMG eval --model "$M" --data "$D" --task rollout --num-samples 24 --execute-sec
     --out "$WORK/ev-roll-2" --json > "$WORK/ev-roll-2.json"
 $OMG eval --model "$M" --data "$D" --task rollout --num-samples 24 --execute-seconds 0.5 --no-sim \
     --out "$WORK/ev-roll-05" --json > "$WORK/ev-roll-05.json"
-python "$HERE/text_openings.py" --model "$M" --data "$D" --split train --json > "$WORK/openings-train.json"
-python "$HERE/text_openings.py" --model "$M" --data "$D" --split val --json > "$WORK/openings-val.json"
+python "$HERE/text_openings.py" --model "$M" --data "$D" --split train --steps 10 --json > "$WORK/openings-train.json"
+python "$HERE/text_openings.py" --model "$M" --data "$D" --split val --steps 10 --json > "$WORK/openings-val.json"
 python "$HERE/vision_x0_change.py" --model "$M" --data "$D" --json > "$WORK/vision-x0.json"
 
 # 6. copy it into the package (fails over 20 MB), with the evaluations' summaries in its metadata
-python "$HERE/ship.py" "$WORK/pico-run" --guidance text=1.0 --data "$D" --eval-dir "$WORK/ev-hr" \
+python "$HERE/ship.py" "$WORK/pico-run" --guidance text=1.0 --data "$D" --weights-dtype float16 --eval-dir "$WORK/ev-hr" \
     --eval-dir "$WORK/ev-pico" --eval-dir "$WORK/ev-pico-dropped" --eval-dir "$WORK/ev-audio" \
     --eval-dir "$WORK/ev-audio-shuffled" --eval-dir "$WORK/ev-text-k8" --eval-dir "$WORK/ev-roll-2" \
     --eval-dir "$WORK/ev-roll-05"

@@ -1,7 +1,7 @@
 """Copy a trained run into the package as the default model (``omg_core/assets/models/default``).
 
     python experiments/default_model/ship.py RUN [--eval-dir DIR]... [--guidance text=1.0] [--data DATASET]
-        [--dest DIR] [--max-mb 20]
+        [--dest DIR] [--max-mb 20] [--weights-dtype float16]
 
 Loads RUN's exported model (the EMA weights), checks that it names its text
 encoder portably (``pkg://`` or a hub id, never this machine's absolute path),
@@ -76,6 +76,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dest", type=Path, default=DEFAULT_DEST)
     parser.add_argument("--max-mb", type=float, default=20.0)
     parser.add_argument(
+        "--weights-dtype", choices=("float32", "float16"), default="float32",
+        help="Storage dtype of the weights (loading casts them to fp32): float16 halves the file.",
+    )
+    parser.add_argument(
         "--guidance",
         default="",
         help="Recommended guidance, 'NAME=SCALE,...' (e.g. text=1.0): the default when a call gives none.",
@@ -128,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         fps=checkpoint.fps,
         metadata=metadata,
         recommended_guidance=recommended or dict(checkpoint.recommended_guidance),
+        weights_dtype=args.weights_dtype,
     )
     shutil.copyfile(HERE / "MODEL_CARD.md", staging / "README.md")
     size_mb = sum(p.stat().st_size for p in staging.rglob("*") if p.is_file()) / 1e6

@@ -113,9 +113,15 @@ def _preset_of(config: MotionDiTConfig) -> str | None:
     return None
 
 
-def _state_for_saving(module: nn.Module) -> dict[str, torch.Tensor]:
+WEIGHTS_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
+
+
+def _state_for_saving(module: nn.Module, dtype: torch.dtype | None = None) -> dict[str, torch.Tensor]:
     # safetensors refuses shared / non-contiguous storage; clone keeps each tensor standalone.
-    return {key: value.detach().to("cpu").contiguous().clone() for key, value in module.state_dict().items()}
+    state = {key: value.detach().to("cpu").contiguous().clone() for key, value in module.state_dict().items()}
+    if dtype is not None:
+        state = {key: value.to(dtype) if value.dtype == torch.float32 else value for key, value in state.items()}
+    return state
 
 
 def save_pretrained(
@@ -128,6 +134,7 @@ def save_pretrained(
     recommended_guidance: dict[str, float] | None = None,
     sampling_profile: str = "omg",
     preset: str | None = None,
+    weights_dtype: str = "float32",
 ) -> Path:
     """Write ``model`` (and its normalizer) as a checkpoint directory, atomically; returns its path.
 
@@ -135,7 +142,13 @@ def save_pretrained(
         (:attr:`CheckpointConfig.recommended_guidance`); generation uses them when a call gives none.
     sampling_profile: how generation samples by default (:attr:`CheckpointConfig.sampling_profile`).
     preset: the backbone preset to record (default: the preset the backbone config equals, if any).
+    weights_dtype: storage dtype of the floating-point weights (float32, float16, bfloat16); loading casts
+        them to the model's dtype (fp32), so a half-precision file halves the size at a rounding error of
+        the weights (2^-11 relative for float16). The normalizer is always stored in float64/float32.
     """
+    if weights_dtype not in WEIGHTS_DTYPES:
+        raise ValueError(f"weights_dtype: expected one of {', '.join(WEIGHTS_DTYPES)}, got {weights_dtype!r}")
+    dtype = None if weights_dtype == "float32" else WEIGHTS_DTYPES[weights_dtype]
     target = Path(directory)
     config = CheckpointConfig(
         preset=preset if preset is not None else _preset_of(model.config),
@@ -149,12 +162,13 @@ def save_pretrained(
     )
     with staged_directory(target, is_ours=is_checkpoint_dir, error=CheckpointOverwriteError) as staging:
         write_text_atomic(staging / CONFIG_NAME, config.model_dump_json(indent=2) + "\n")
-        save_safetensors(_state_for_saving(model.backbone), staging / MODEL_WEIGHTS_NAME, {"omg_version": __version__})
+        save_safetensors(_state_for_saving(model.backbone, dtype), staging / MODEL_WEIGHTS_NAME,
+                         {"omg_version": __version__, "weights_dtype": weights_dtype})
         if normalizer is not None:
             normalizer.save(staging / NORMALIZER_NAME)
         (staging / MODALITY_DIR).mkdir()
         for name, module in model.modality_modules.items():
-            save_safetensors(_state_for_saving(module), staging / MODALITY_DIR / f"{name}.safetensors")
+            save_safetensors(_state_for_saving(module, dtype), staging / MODALITY_DIR / f"{name}.safetensors")
         seal_checkpoint(staging)
     return target
 
