@@ -63,6 +63,17 @@ def _cpu_count() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+def _portable(value: Any) -> Any:
+    """The record without this machine's absolute paths (a run's, a dataset's): each becomes its last component."""
+    if isinstance(value, dict):
+        return {key: _portable(item) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_portable(item) for item in value]
+    if isinstance(value, str) and value.startswith("/") and "\n" not in value and " " not in value:
+        return Path(value).name
+    return value
+
+
 def _eval_summary(eval_dir: Path) -> dict[str, Any]:
     results = json.loads((eval_dir / "results.json").read_text())
     keep = ("task", "metrics", "reference", "baseline", "ratios", "summary", "config", "timings")
@@ -122,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     if args.eval_dir:
         metadata["evaluation"] = {d.name: _eval_summary(d) for d in args.eval_dir}
+    metadata = _portable(metadata)
 
     staging = args.dest.parent / f".{args.dest.name}.ship"
     shutil.rmtree(staging, ignore_errors=True)
