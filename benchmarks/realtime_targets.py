@@ -56,8 +56,9 @@ def _percentiles(values: list[float]) -> dict[str, float]:
 def _plan(args: argparse.Namespace) -> dict[str, Any]:
     from omg_core.diffusion import HISTORY_KEY, Guidance
     from omg_core.diffusion.samplers import make_scheduler, parse_sampler
-    from omg_core.model.conditioning import Condition
+    from omg_core.conditioning import Condition
     from omg_core.model.denoiser import OMGDenoiser
+    from omg_core.plugins import resolve_modalities
     from omg_core.runtime.acceleration import GuidedSampler
     from omg_core.runtime.bench import BENCH_MODALITY, BenchTextConfig, bench_modality, machine_info
 
@@ -78,7 +79,7 @@ def _plan(args: argparse.Namespace) -> dict[str, Any]:
     else:
         with bench_modality():
             torch.manual_seed(0)
-            model = OMGDenoiser(args.preset, [BenchTextConfig()]).eval()
+            model = OMGDenoiser(args.preset, resolve_modalities([BenchTextConfig()])).eval()
             model.requires_grad_(False)
             cfg = model.config
             g = torch.Generator().manual_seed(1)

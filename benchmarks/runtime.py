@@ -59,17 +59,19 @@ def _table(args: argparse.Namespace) -> dict[str, Any]:
 def _random_pipeline(preset: str, modalities: list[Any], directory: Path):
     """A randomly initialized checkpoint of ``preset`` (adapters perturbed so conditions matter), loaded as OMG."""
     from omg_core.model.denoiser import OMGDenoiser
+    from omg_core.model.pretrained import save_pretrained
     from omg_core.motion.normalizer import Normalizer
+    from omg_core.plugins import resolve_modalities
     from omg_core.runtime.pipeline import OMG
 
     torch.manual_seed(0)
-    model = OMGDenoiser(preset, modalities)
+    model = OMGDenoiser(preset, resolve_modalities(modalities))
     generator = torch.Generator().manual_seed(1)
     with torch.no_grad():
         for module in model.modality_modules.values():
             for param in module.parameters():
                 param.add_(0.02 * torch.randn(param.shape, generator=generator))
-    model.save_pretrained(directory, normalizer=Normalizer.from_official_stats(STATS))
+    save_pretrained(model, directory, normalizer=Normalizer.from_official_stats(STATS))
     return OMG.from_pretrained(directory)
 
 

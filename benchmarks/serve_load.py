@@ -64,14 +64,16 @@ def random_s_checkpoint(directory: Path) -> Path:
     import torch
 
     from omg_core.model.denoiser import OMGDenoiser
+    from omg_core.model.pretrained import save_pretrained
     from omg_core.motion.normalizer import Normalizer
+    from omg_core.plugins import resolve_modalities
     from omg_core.runtime.pipeline import OMG
 
     shipped = OMG.from_pretrained()
     text_config = shipped.model.modality_configs["text"]
     torch.manual_seed(0)
-    model = OMGDenoiser("S", [text_config])
-    model.save_pretrained(directory, normalizer=Normalizer.from_official_stats(SHARED / "g1" / "stats" / "g1_125d_stats.json"))
+    model = OMGDenoiser("S", resolve_modalities([text_config]))
+    save_pretrained(model, directory, normalizer=Normalizer.from_official_stats(SHARED / "g1" / "stats" / "g1_125d_stats.json"))
     return directory
 
 

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from torch import Tensor, nn
 
-    from omg_core.model.conditioning import Condition, ContextTokens, FrameModulation
+    from omg_core.conditioning import Condition, ContextTokens, FrameModulation
     from omg_core.plugins.manager import PluginInfo
     from omg_core.plugins.spec import ModalityConfig, ModalitySpec, MotionWindow
 
@@ -111,7 +111,7 @@ def _run_checks(
     from torch import nn
 
     from omg_core.errors import PluginError
-    from omg_core.model.conditioning import Condition, drop
+    from omg_core.conditioning import Condition, drop
     from omg_core.plugins.spec import validate_modality_spec
 
     try:
@@ -287,7 +287,7 @@ def _check_condition(
 ) -> None:
     import torch
 
-    from omg_core.model.conditioning import Condition
+    from omg_core.conditioning import Condition
 
     checker.expect(isinstance(condition, Condition), f"{what} must return a Condition, got {type(condition).__name__}")
     value, mask = condition.value, condition.mask
@@ -324,7 +324,7 @@ def _check_output(
     import torch
     from torch import Tensor
 
-    from omg_core.model.conditioning import ContextTokens, FrameModulation
+    from omg_core.conditioning import ContextTokens, FrameModulation
 
     batch = condition.batch_size
     encoded = checker.call(f"encoder on {what}", module.encoder, condition)

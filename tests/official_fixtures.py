@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from omg_core.model.conditioning import Condition
+from omg_core.conditioning import Condition
 from omg_core.model.denoiser import OMGDenoiser
 from omg_modalities.text.modeling import ATTENTION_MASK_KEY, TextEncoder
 

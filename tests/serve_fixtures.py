@@ -16,6 +16,8 @@ from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.normalizer import Normalizer
 from omg_core.serve.planner import PipelinePlanner, Planner, ServeConfig
 from omg_core.serve.server import PlanServer
+from omg_core.plugins import resolve_modalities
+from omg_core.model.pretrained import save_pretrained
 
 OFFICIAL = Path(__file__).resolve().parents[2] / "shared" / "official"
 STEPS = 2  # DDIM steps of test plans: the production sampler, cheap
@@ -27,13 +29,13 @@ def build_serve_checkpoint(directory: Path, t5_dir: Path, stats_path: Path) -> P
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
-        model = OMGDenoiser("tiny", [TextConfig(encoder=str(t5_dir), embed_dim=TINY_WIDTH), "audio", "human_ref"])
+        model = OMGDenoiser("tiny", resolve_modalities([TextConfig(encoder=str(t5_dir), embed_dim=TINY_WIDTH), "audio", "human_ref"]))
         generator = torch.Generator().manual_seed(3)
         with torch.no_grad():  # non-zero adapters so every condition changes the plan
             for module in model.modality_modules.values():
                 for param in module.parameters():
                     param.add_(0.05 * torch.randn(param.shape, generator=generator))
-    model.save_pretrained(directory, normalizer=Normalizer.from_official_stats(stats_path))
+    save_pretrained(model, directory, normalizer=Normalizer.from_official_stats(stats_path))
     return directory
 
 

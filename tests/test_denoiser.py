@@ -15,6 +15,8 @@ from omg_core.model.pretrained import load_pretrained, save_pretrained
 from omg_core.motion.normalizer import Normalizer
 from omg_core.testing import registered_plugin
 from plugin_fixtures import constant_plugin_module
+from omg_core.plugins import resolve_modalities
+from omg_core.plugins import get_modality
 
 H, L, F = 60, 10, 125
 
@@ -52,14 +54,14 @@ def test_adding_a_modality_leaves_outputs_identical(plugin):
     x_t, t, conditions = _inputs()
     history_only = {HISTORY_KEY: conditions[HISTORY_KEY]}
     before = model(x_t, t, history_only)
-    model.add_modality("constant")  # frame modality: zero-init FiLM adapter
+    model.add_modality(get_modality("constant"))  # frame modality: zero-init FiLM adapter
     after = model(x_t, t, {HISTORY_KEY: conditions[HISTORY_KEY], "constant": conditions["constant"]})
     assert torch.equal(before, after)
 
 
 def test_dropped_modality_equals_absent_and_null(plugin):
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", ["constant", "tag"]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities(["constant", "tag"])).eval()
     _perturb_adapters(model)
     x_t, t, conditions = _inputs()
     keep = torch.tensor([True, False, True])
@@ -82,7 +84,7 @@ def test_dropped_modality_equals_absent_and_null(plugin):
 
 
 def test_training_dropout_rates_follow_plugin_configs(plugin):
-    model = OMGDenoiser("tiny", ["constant", "tag"])
+    model = OMGDenoiser("tiny", resolve_modalities(["constant", "tag"]))
     g = torch.Generator().manual_seed(0)
     n = 20000
     kept_constant = model.dropout_keep("constant", n, g).float().mean().item()
@@ -96,7 +98,7 @@ def test_training_dropout_rates_follow_plugin_configs(plugin):
 
 def test_batched_guidance_equals_sequential_on_real_model(plugin):
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", ["constant", "tag"]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities(["constant", "tag"])).eval()
     _perturb_adapters(model)
     x_t, t, conditions = _inputs()
     guidance = Guidance.per_modality({"constant": 2.0, "tag": 3.0})
@@ -108,7 +110,7 @@ def test_batched_guidance_equals_sequential_on_real_model(plugin):
 
 def test_cached_encoding_matches_forward(plugin):
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", ["constant", "tag"]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities(["constant", "tag"])).eval()
     _perturb_adapters(model)
     x_t, t, conditions = _inputs()
     encoded = model.encode_conditions(conditions)
@@ -116,18 +118,18 @@ def test_cached_encoding_matches_forward(plugin):
 
 
 def test_unknown_condition_and_duplicate_modality_errors(plugin):
-    model = OMGDenoiser("tiny", ["constant"])
+    model = OMGDenoiser("tiny", resolve_modalities(["constant"]))
     x_t, t, conditions = _inputs()
     with pytest.raises(ModelInputError, match="'tag' is not a modality of this model"):
         model(x_t, t, conditions)
     with pytest.raises(ConfigError, match="already part"):
-        model.add_modality("constant")
+        model.add_modality(get_modality("constant"))
     with pytest.raises(ModelInputError, match="missing 'history'"):
         model(x_t, t, {"constant": conditions["constant"]})
 
 
 def test_freeze_backbone_keeps_plugins_trainable(plugin):
-    model = OMGDenoiser("tiny", ["constant", "tag"])
+    model = OMGDenoiser("tiny", resolve_modalities(["constant", "tag"]))
     frozen = model.freeze_backbone()
     assert frozen == model.backbone.num_parameters()
     x_t, t, conditions = _inputs()
@@ -148,7 +150,7 @@ def _trained_like(model: OMGDenoiser) -> OMGDenoiser:
 
 def test_save_load_round_trip_identical_outputs(plugin, tmp_path):
     torch.manual_seed(0)
-    model = _trained_like(OMGDenoiser("tiny", ["constant", "tag"]))
+    model = _trained_like(OMGDenoiser("tiny", resolve_modalities(["constant", "tag"])))
     normalizer = Normalizer.from_data(torch.randn(500, F, dtype=torch.float64))
     out_dir = save_pretrained(model, tmp_path / "run", normalizer=normalizer, metadata={"steps": 3})
     assert sorted(p.name for p in out_dir.iterdir()) == ["SHA256SUMS", "config.json", "modalities",
@@ -161,13 +163,13 @@ def test_save_load_round_trip_identical_outputs(plugin, tmp_path):
         assert torch.equal(model(x_t, t, conditions), loaded(x_t, t, conditions))
     assert torch.equal(normalizer.mean, loaded_norm.mean) and torch.equal(normalizer.std, loaded_norm.std)
     # the class-level aliases
-    again = OMGDenoiser.from_pretrained(out_dir)
+    again = load_pretrained(out_dir)[0]
     with torch.no_grad():
         assert torch.equal(again(x_t, t, conditions), loaded(x_t, t, conditions))
 
 
 def test_save_is_atomic_and_replaces_previous(plugin, tmp_path):
-    model = OMGDenoiser("tiny", ["constant"])
+    model = OMGDenoiser("tiny", resolve_modalities(["constant"]))
     target = save_pretrained(model, tmp_path / "run")
     save_pretrained(model, target)  # overwrite an existing checkpoint
     leftovers = [p.name for p in tmp_path.iterdir() if p.name != "run"]
@@ -180,7 +182,7 @@ def test_save_is_atomic_and_replaces_previous(plugin, tmp_path):
 
 
 def test_load_errors_are_clear(plugin, tmp_path):
-    model = OMGDenoiser("tiny", ["constant"])
+    model = OMGDenoiser("tiny", resolve_modalities(["constant"]))
     ckpt = save_pretrained(model, tmp_path / "run")
 
     with pytest.raises(CheckpointError, match="no such checkpoint"):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
+from omg_core.conditioning import ModelInputError
 from omg_core.diffusion import CosineSchedule, DDIMScheduler, ScheduleConfig, ddim_sample, x0_mse
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import ModelInputError
 
 diffusers = pytest.importorskip("diffusers")
 

@@ -16,6 +16,7 @@ from omg_core.motion import features
 from omg_core.motion.g1 import BODY_NAMES, JOINT_NAMES, QPOS_DIM
 from omg_core.motion.io import Motion, read_g1_csv, save_motion
 from omg_core.motion.normalizer import OFFICIAL_FEATURE_LAYOUT, Normalizer
+from omg_core.plugins import resolve_modalities
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "formats.md"
 G1_MOVES = Path(__file__).resolve().parents[2] / "shared" / "data" / "g1-moves"
@@ -97,7 +98,7 @@ def test_checkpoint_layout_matches_what_save_pretrained_writes(doc: str, tmp_pat
     assert documented == names
 
     audio = get_modality("audio")
-    model = OMGDenoiser(MotionDiTConfig.from_preset("tiny"), [audio.default_config()])
+    model = OMGDenoiser(MotionDiTConfig.from_preset("tiny"), resolve_modalities([audio.default_config()]))
     normalizer = Normalizer(torch.zeros(125), torch.ones(125))
     out = pretrained.save_pretrained(model, tmp_path / "ckpt", normalizer=normalizer)
     written = {str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()}

@@ -27,6 +27,8 @@ from omg_core.eval.rollout import (
 from omg_core.eval.runner import EvalConfig, run_eval
 from omg_core.motion.g1 import G1
 from omg_core.motion.io import load_motion
+from omg_core.plugins import resolve_modalities
+from omg_core.model.pretrained import save_pretrained
 
 FPS = 30.0
 CLIPS = ("B_HandsUp", "M_ShortMove14")
@@ -129,9 +131,9 @@ def work(tmp_path_factory, g1_moves_dir, g1_models_dir) -> dict[str, Path]:
     encoder = build_tiny_t5(root / "tiny-t5", g1_moves_captions(g1_moves_dir))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
-        model = OMGDenoiser("tiny", [TextConfig(encoder=str(encoder), embed_dim=32)])
+        model = OMGDenoiser("tiny", resolve_modalities([TextConfig(encoder=str(encoder), embed_dim=32)]))
     stats = g1_models_dir / "stats" / "g1_125d_stats.json"
-    run = model.save_pretrained(root / "run", normalizer=Normalizer.from_official_stats(stats))
+    run = save_pretrained(model, root / "run", normalizer=Normalizer.from_official_stats(stats))
     return {"root": root, "dataset": dataset, "run": run}
 
 

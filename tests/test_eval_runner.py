@@ -28,6 +28,8 @@ from omg_core.eval.runner import (
 )
 from omg_core.motion.g1 import G1
 from omg_core.motion.io import load_motion
+from omg_core.plugins import resolve_modalities
+from omg_core.model.pretrained import save_pretrained
 
 CLIPS = ("M_ShortMove14", "M_ShortMove15", "B_HandsUp")
 
@@ -69,8 +71,8 @@ def work(tmp_path_factory, g1_moves_dir, audio_dir, g1_models_dir) -> dict[str, 
     encoder = build_tiny_t5(root / "tiny-t5", g1_moves_captions(g1_moves_dir))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
-        model = OMGDenoiser("tiny", [TextConfig(encoder=str(encoder), embed_dim=32), "audio", "human_ref", "pico"])
-    run = model.save_pretrained(root / "run", normalizer=Normalizer.from_official_stats(g1_models_dir / "stats" / "g1_125d_stats.json"))
+        model = OMGDenoiser("tiny", resolve_modalities([TextConfig(encoder=str(encoder), embed_dim=32), "audio", "human_ref", "pico"]))
+    run = save_pretrained(model, root / "run", normalizer=Normalizer.from_official_stats(g1_models_dir / "stats" / "g1_125d_stats.json"))
     return {"root": root, "dataset": dataset, "encoder": encoder, "run": run}
 
 

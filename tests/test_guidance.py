@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from omg_core.conditioning import Condition, ModelInputError
 from omg_core.diffusion import (
     HISTORY_KEY,
     DDIMScheduler,
@@ -18,7 +19,6 @@ from omg_core.diffusion import (
     ddim_sample,
 )
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import Condition, ModelInputError
 
 HORIZON = 60
 CHANNELS = 36

@@ -53,6 +53,7 @@ from omg_modalities.audio import (
     num_frames,
     read_audio,
 )
+from omg_core.plugins import resolve_modalities
 
 FPS = 30.0
 HORIZON = 60
@@ -571,7 +572,7 @@ def test_tiny_model_trains_one_step_generates_and_round_trips(audio_registry, au
     torch.manual_seed(0)
     spec = get_modality("audio")
     config = spec.default_config()
-    model = OMGDenoiser("tiny", ["audio"])
+    model = OMGDenoiser("tiny", resolve_modalities(["audio"]))
     horizon, history_len, feature_dim = model.config.horizon, model.config.history_len, model.config.feature_dim
     audio = spec.collate(
         [

@@ -50,6 +50,7 @@ from omg_modalities.human_ref import (
     resample_positions,
     y_up_to_z_up,
 )
+from omg_core.plugins import resolve_modalities
 
 FPS = 30.0
 H = 60
@@ -436,7 +437,7 @@ def test_tiny_model_trains_one_step_generates_and_round_trips(human_ref_registry
     spec = get_modality("human_ref")
     normalizer = Normalizer.from_official_stats(g1_models_dir / "stats" / "g1_125d_stats.json")
     x0, conditions = _batch(salsa, g1, spec, normalizer, [120, 480])
-    model = OMGDenoiser("tiny", ["human_ref"])
+    model = OMGDenoiser("tiny", resolve_modalities(["human_ref"]))
     schedule = CosineSchedule()
     generator = torch.Generator().manual_seed(0)
     t = schedule.sample_timesteps(2, generator)

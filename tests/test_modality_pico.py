@@ -425,7 +425,7 @@ def test_tiny_model_gains_pico_by_finetuning_trains_generates_and_round_trips(
     model = OMGDenoiser("tiny").eval()
     with torch.no_grad():
         before = model(x_t, t, {HISTORY_KEY: history_condition})
-    model.add_modality("pico")
+    model.add_modality(get_modality("pico"))
     with torch.no_grad():
         assert torch.equal(model(x_t, t, conditions), before)
 

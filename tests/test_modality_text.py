@@ -36,6 +36,7 @@ from omg_modalities.text import (
     read_encoder_width,
     resolve_encoder_source,
 )
+from omg_core.plugins import resolve_modalities
 
 H, L, F = 60, 10, 125
 
@@ -323,7 +324,7 @@ def test_padding_is_masked(spec, config, captions):
     assert length == int(long.mask.sum()) and torch.equal(short.value[:, :length], long.value[:, :length])
 
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", [config]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities([config])).eval()
     with torch.no_grad():
         for p in model.modality_modules.parameters():
             p.add_(0.1 * torch.randn_like(p))
@@ -369,7 +370,7 @@ def _training_batch(spec: TextSpec, config: TextConfig, captions: list[str], bat
 
 def test_tiny_model_trains_one_step_and_generates(spec, config, captions):
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", [config])
+    model = OMGDenoiser("tiny", resolve_modalities([config]))
     scheduler = DDIMScheduler()
     x0, conditions, generator = _training_batch(spec, config, captions, batch=4, seed=0)
     optimizer = torch.optim.AdamW(model.optimizer_groups(weight_decay=0.01), lr=1e-3)
@@ -402,7 +403,7 @@ def test_tiny_model_trains_one_step_and_generates(spec, config, captions):
 
 def test_save_and_load_pretrained_identical_outputs(spec, config, captions, tmp_path):
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", [config]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities([config])).eval()
     with torch.no_grad():
         for p in model.modality_modules.parameters():
             p.add_(0.1 * torch.randn_like(p))

@@ -43,6 +43,7 @@ from omg_modalities.vision.camera import VisionRenderError, available_backend
 from omg_modalities.vision.encoder import patchify
 from omg_modalities.vision.scene import TargetSquare, VisionSceneConfig
 from omg_modalities.vision.spec import example_image
+from omg_core.plugins import resolve_modalities
 
 H, L, F = 60, 10, 125
 STAND = np.array([0.0, 0.0, 0.793, 1.0, 0.0, 0.0, 0.0] + [0.0] * 29)  # pelvis height of the G1 MJCF's home pose
@@ -508,7 +509,7 @@ def test_tiny_model_trains_one_step_and_generates(source, request, motion_window
     windows, motion = motion_windows
     images = _images(source, request, windows)
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", ["vision"])
+    model = OMGDenoiser("tiny", resolve_modalities(["vision"]))
     conditions, x0 = _batch(images, ["yellow", "blue", "red", "blue"], motion)
     scheduler = DDIMScheduler()
     optimizer = torch.optim.AdamW(model.optimizer_groups(weight_decay=0.01), lr=1e-3)
@@ -549,7 +550,7 @@ def test_tiny_model_trains_one_step_and_generates(source, request, motion_window
 def test_dropped_vision_equals_no_vision(motion_windows):
     windows, motion = motion_windows
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", ["vision"]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities(["vision"])).eval()
     conditions, x0 = _batch(_images("synthetic", None, windows), ["yellow", "blue", "red", "blue"], motion)
     t = torch.full((4,), 500)
     keep = torch.tensor([True, False, True, False])
@@ -565,7 +566,7 @@ def test_save_and_load_pretrained_gives_identical_outputs(tmp_path, motion_windo
     windows, motion = motion_windows
     torch.manual_seed(0)
     config = VisionConfig(depth=1, embed_dim=64, commands=("yellow", "blue", "red"))
-    model = OMGDenoiser("tiny", [config]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities([config])).eval()
     generator = torch.Generator().manual_seed(3)
     with torch.no_grad():  # as if trained: move the vision weights off their init
         for parameter in model.modality_modules["vision"].parameters():

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from omg_core.model.conditioning import Condition, drop
+from omg_core.conditioning import Condition, drop
 from omg_core.motion.normalizer import Normalizer
 from omg_core.official import export_official, import_official
 from official_fixtures import load_table, text_condition, use_table

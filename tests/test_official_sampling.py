@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 import torch
 
+from omg_core.conditioning import Condition, drop
 from omg_core.diffusion.guidance import Guidance
 from omg_core.diffusion.scheduler import DDIMScheduler, official_respaced_alphas_cumprod, official_timesteps
-from omg_core.model.conditioning import Condition, drop
 from omg_core.motion import features
 from omg_core.official import import_official
 from omg_core.runtime import OMG

@@ -22,9 +22,9 @@ import torch
 from pydantic import BaseModel, ConfigDict, ValidationError
 from torch import nn
 
+from omg_core.conditioning import Condition, ContextTokens
 from omg_core.errors import ConfigError, PluginError
 from omg_core.model.adapters import ContextProjector, FiLMAdapter
-from omg_core.model.conditioning import Condition, ContextTokens
 from omg_core.plugins import (
     ALLOW_ENV,
     DENY_ENV,

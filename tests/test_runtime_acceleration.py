@@ -22,6 +22,7 @@ from omg_core.runtime.acceleration import (
     expand_branches,
 )
 from omg_core.testing import registered_plugin
+from omg_core.plugins import resolve_modalities
 
 H, L, F = 60, 10, 125
 STEPS = 12
@@ -48,7 +49,7 @@ def model(plugin, request) -> OMGDenoiser:
     """Our tiny backbone, and the official release's denoiser at the same size (every row runs on both)."""
     torch.manual_seed(0)
     backbone = "tiny" if request.param == "tiny" else MotionDiTConfig(**official_backbone(64, 2, 4, dropout=0.0))
-    return _perturbed(OMGDenoiser(backbone, ["constant", "tag"]))
+    return _perturbed(OMGDenoiser(backbone, resolve_modalities(["constant", "tag"])))
 
 
 def _conditions(batch: int = 2, seed: int = 0) -> dict[str, Condition]:
@@ -98,7 +99,7 @@ def test_denoise_prepared_with_adaln_and_last_history_residual(plugin):
               "x0_residual": "last_history", "qk_norm": True}
     from omg_core.model.config import MotionDiTConfig
 
-    model = _perturbed(OMGDenoiser(MotionDiTConfig(**config), [{"kind": "human_ref", "adapter": "adaln"}, "constant"]))
+    model = _perturbed(OMGDenoiser(MotionDiTConfig(**config), resolve_modalities([{"kind": "human_ref", "adapter": "adaln"}, "constant"])))
     g = torch.Generator().manual_seed(5)
     conditions = {
         HISTORY_KEY: Condition(torch.randn(3, L, F, generator=g), torch.ones(3, dtype=torch.bool)),

@@ -30,6 +30,7 @@ pytest.importorskip("onnxruntime", reason="the onnx extra is not installed (pip 
 pytest.importorskip("onnxscript", reason="torch's ONNX exporter needs onnxscript (pip install 'omg[onnx]')")
 
 from omg_core.runtime.export import ExportError, OnnxDenoiser, export_onnx
+from omg_core.plugins import resolve_modalities
 
 STEPS = 6
 
@@ -141,9 +142,9 @@ def test_onnx_backend_rejects_mismatches(plugin, run_dir, exported, tmp_path):
     with pytest.raises(ConfigError, match="cannot be combined with cache_context=False, compile"):
         GuidedSampler(pipe.model, AccelerationConfig(cache_context=False, compile=True), onnx=exported)
     with pytest.raises(ExportError, match="the model has"):
-        GuidedSampler(OMGDenoiser("S", ["tag"]), onnx=exported)
+        GuidedSampler(OMGDenoiser("S", resolve_modalities(["tag"])), onnx=exported)
     with pytest.raises(ExportError, match="this model's modalities need"):
-        GuidedSampler(OMGDenoiser("tiny", ["tag"]), onnx=exported)  # no frame modality: no film input
+        GuidedSampler(OMGDenoiser("tiny", resolve_modalities(["tag"])), onnx=exported)  # no frame modality: no film input
     with pytest.raises(ExportError, match="no such ONNX file"):
         OnnxDenoiser(tmp_path / "missing.onnx")
     garbage = tmp_path / "garbage.onnx"
@@ -165,7 +166,7 @@ def test_gated_context_exports_and_matches_pytorch(tmp_path):
     from omg_core.plugins import get_modality
 
     torch.manual_seed(3)
-    model = OMGDenoiser("tiny", ["vision"]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities(["vision"])).eval()
     spec = get_modality("vision")
     config = model.modality_configs["vision"]
     path = tmp_path / "vision.onnx"

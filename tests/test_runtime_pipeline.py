@@ -20,6 +20,8 @@ from omg_core.runtime import pipeline as pipeline_module
 from omg_core.runtime.acceleration import AccelerationConfig
 from omg_core.runtime.pipeline import resolve_guidance
 from omg_core.testing import registered_plugin
+from omg_core.plugins import resolve_modalities
+from omg_core.model.pretrained import save_pretrained
 
 MUSIC = "trumpet_loop_90bpm.ogg"
 STEPS = 4
@@ -29,13 +31,13 @@ def build_checkpoint(directory: Path, stats_path: Path, modalities=("audio", "ta
     """A tiny OMGDenoiser with non-zero adapters and the official feature statistics, saved as a checkpoint."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
-        model = OMGDenoiser("tiny", list(modalities))
+        model = OMGDenoiser("tiny", resolve_modalities(list(modalities)))
         generator = torch.Generator().manual_seed(7)
         with torch.no_grad():
             for module in model.modality_modules.values():
                 for param in module.parameters():
                     param.add_(0.05 * torch.randn(param.shape, generator=generator))
-    model.save_pretrained(directory, normalizer=Normalizer.from_official_stats(stats_path))
+    save_pretrained(model, directory, normalizer=Normalizer.from_official_stats(stats_path))
     return directory
 
 
@@ -237,7 +239,7 @@ def test_checkpoint_recommended_guidance_reaches_generate(plugin, run_dir, tmp_p
     np.testing.assert_array_equal(motion.features_normalized, explicit.features_normalized)
     # save_pretrained writes it; names outside the model's modalities are rejected with the file named
     model, normalizer, _ = load_pretrained(tuned)
-    resaved = model.save_pretrained(tmp_path / "resaved", normalizer=normalizer, recommended_guidance={"audio": 1.0})
+    resaved = save_pretrained(model, tmp_path / "resaved", normalizer=normalizer, recommended_guidance={"audio": 1.0})
     assert OMG.from_pretrained(resaved).recommended_guidance == {"audio": 1.0}
     config["recommended_guidance"] = {"video": 1.0}
     (tuned / CONFIG_NAME).write_text(json.dumps(config))
@@ -332,7 +334,7 @@ def test_from_pretrained_default_model_and_errors(run_dir, tmp_path, monkeypatch
     shipped = OMG.from_pretrained()
     assert shipped.modalities == ["audio", "tag", "constant"] and shipped.source == str(run_dir)
 
-    OMGDenoiser("tiny").save_pretrained(tmp_path / "no-stats")
+    save_pretrained(OMGDenoiser("tiny"), tmp_path / "no-stats")
     with pytest.raises(CheckpointError, match="has no normalizer"):
         OMG.from_pretrained(tmp_path / "no-stats")
     with pytest.raises(CheckpointError, match="no such checkpoint directory"):

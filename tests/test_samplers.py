@@ -7,15 +7,16 @@ import pytest
 import torch
 from plugin_fixtures import constant_plugin_module
 
+from omg_core.conditioning import ModelInputError
 from omg_core.diffusion import HISTORY_KEY, CosineSchedule, DDIMScheduler, Guidance
 from omg_core.diffusion.dpm_solver import DPMSolverMultistepScheduler, solver_timesteps
 from omg_core.diffusion.samplers import SamplerConfig, make_scheduler, parse_guidance_interval, sampler_config
 from omg_core.errors import ConfigError
 from omg_core.model import Condition
-from omg_core.model.conditioning import ModelInputError
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler
 from omg_core.testing import registered_plugin
+from omg_core.plugins import resolve_modalities
 
 diffusers = pytest.importorskip("diffusers")
 
@@ -27,7 +28,7 @@ def model() -> OMGDenoiser:
     """A fixed tiny denoiser with non-zero adapters, so the CFG branches differ."""
     with registered_plugin(constant_plugin_module(), name="omg-constant-samplers"):
         torch.manual_seed(0)
-        denoiser = OMGDenoiser("tiny", ["constant", "tag"])
+        denoiser = OMGDenoiser("tiny", resolve_modalities(["constant", "tag"]))
         generator = torch.Generator().manual_seed(7)
         with torch.no_grad():
             for module in denoiser.modality_modules.values():

@@ -21,6 +21,7 @@ from omg_core.model import Condition, ModelInputError
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.normalizer import Normalizer
 from omg_core.train.batching import ConditionBuilder, FeatureRenormalizer
+from omg_core.plugins import resolve_modalities
 
 SHORT_CLIPS = ("M_ShortMove14", "M_ShortMove15", "B_HandsUp", "M_ShortMove16")
 SOURCE_NAME = "g1-moves"
@@ -115,7 +116,7 @@ def test_history_and_future_become_the_history_condition_and_target(window_batch
 
 def test_frame_tensor_modality_keeps_its_mask_and_missing_one_is_null(window_batch):
     batch = window_batch
-    model = OMGDenoiser("tiny", ["human_ref", "audio"])
+    model = OMGDenoiser("tiny", resolve_modalities(["human_ref", "audio"]))
     batch = dict(batch)
     human = torch.randn(8, 60, 66)
     mask = torch.rand(8, 60) > 0.3
@@ -134,7 +135,7 @@ def test_text_list_is_preprocessed_collated_and_masked(window_batch, tmp_path, g
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     encoder = build_tiny_t5(tmp_path / "t5", g1_moves_captions(g1_moves_dir))
     batch = window_batch
-    model = OMGDenoiser("tiny", [{"kind": "text", "encoder": str(encoder), "embed_dim": 32}])
+    model = OMGDenoiser("tiny", resolve_modalities([{"kind": "text", "encoder": str(encoder), "embed_dim": 32}]))
     batch = dict(batch)
     texts = list(batch["text"])
     texts[1] = ""  # no caption
@@ -159,7 +160,7 @@ def test_text_list_is_preprocessed_collated_and_masked(window_batch, tmp_path, g
 
 def test_bad_batches_name_the_key_and_shape(window_batch):
     batch = window_batch
-    model = OMGDenoiser("tiny", ["human_ref"])
+    model = OMGDenoiser("tiny", resolve_modalities(["human_ref"]))
     builder = ConditionBuilder(model)
     with pytest.raises(ModelInputError, match=r"missing 'future'"):
         builder({"history": batch["history"]}, torch.device("cpu"))
@@ -186,7 +187,7 @@ def test_renormalizer_maps_dataset_statistics_to_the_model_statistics():
 
 def test_condition_builder_output_feeds_the_model(window_batch):
     batch = window_batch
-    model = OMGDenoiser("tiny", ["human_ref"])
+    model = OMGDenoiser("tiny", resolve_modalities(["human_ref"]))
     conditions, future = ConditionBuilder(model)(batch, torch.device("cpu"))
     assert isinstance(conditions["human_ref"], Condition)
     out = model(future, torch.zeros(8, dtype=torch.long), conditions)

@@ -12,6 +12,7 @@ from omg_core.model import Condition
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.testing import registered_modality
 from omg_core.train.batching import ConditionBuilder
+from omg_core.plugins import resolve_modalities
 
 CPU = torch.device("cpu")
 
@@ -26,7 +27,7 @@ def window_batch(train_dataset_dir):  # noqa: F811
 def test_pico_is_derived_from_the_window_proxy_devices(window_batch):
     from omg_modalities.pico import g1_proxy_pico_keypoints, pico_features
 
-    model = OMGDenoiser("tiny", ["pico"])
+    model = OMGDenoiser("tiny", resolve_modalities(["pico"]))
     builder = ConditionBuilder(model)
     assert builder.derives("pico")
     conditions, _ = builder(window_batch, CPU)
@@ -43,7 +44,7 @@ def test_pico_is_derived_from_the_window_proxy_devices(window_batch):
 
 def test_modalities_without_from_motion_stay_null(window_batch):
     with registered_modality(constant_plugin_module().ConstantSpec(), plugin_name="constant-null"):
-        model = OMGDenoiser("tiny", ["constant"])
+        model = OMGDenoiser("tiny", resolve_modalities(["constant"]))
         builder = ConditionBuilder(model)
         assert not builder.derives("constant")
         assert not builder(window_batch, CPU)[0]["constant"].mask.any()
@@ -64,7 +65,7 @@ def test_a_derived_condition_is_used_and_checked(window_batch):
         return Condition(window.future_qpos[..., 2:3].repeat(1, 1, config.dim), torch.ones(window.batch_size, dtype=torch.bool))
 
     with registered_modality(_derived_spec(good), plugin_name="constant-derived"):
-        model = OMGDenoiser("tiny", ["constant"])
+        model = OMGDenoiser("tiny", resolve_modalities(["constant"]))
         condition = ConditionBuilder(model)(window_batch, CPU)[0]["constant"]
         assert torch.equal(condition.value[..., 0], window_batch["qpos"][:, 10:, 2])
         assert condition.mask.all()
@@ -83,13 +84,13 @@ def test_a_derived_condition_is_used_and_checked(window_batch):
 )
 def test_a_wrong_derived_condition_names_the_modality_and_plugin(window_batch, make, message):
     with registered_modality(_derived_spec(make), plugin_name="constant-broken-derivation"):
-        model = OMGDenoiser("tiny", ["constant"])
+        model = OMGDenoiser("tiny", resolve_modalities(["constant"]))
         with pytest.raises(PluginError, match=message) as excinfo:
             ConditionBuilder(model)(window_batch, CPU)
     assert "modality 'constant' (plugin 'constant-broken-derivation'): from_motion()" in str(excinfo.value)
 
 
 def test_window_motion_is_shape_checked(window_batch):
-    model = OMGDenoiser("tiny", ["pico"])
+    model = OMGDenoiser("tiny", resolve_modalities(["pico"]))
     with pytest.raises(Exception, match=r"batch\['qpos'\]: expected \[B=8,70,36\]"):
         ConditionBuilder(model)({**window_batch, "qpos": window_batch["qpos"][:, :60]}, CPU)

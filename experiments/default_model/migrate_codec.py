@@ -29,6 +29,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
+from omg_core.plugins import resolve_modalities
+
 # old 6D entry j -> (new 6D entry, sign): c = [R00 R10 R20 R01 R11 R21], r = [R00 R01 R02 R10 R11 R12]
 COLUMN_TO_ROW = ((0, 1.0), (3, 1.0), (2, -1.0), (1, 1.0), (4, 1.0), (5, -1.0))
 ROOT_ROT6D_START = 3
@@ -96,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     new_stats = type("S", (), {"mean": new_norm.mean.double(), "std": new_norm.std.double()})
     target, sign = channel_map(125)
 
-    model = OMGDenoiser(config.backbone, config.modalities)
+    model = OMGDenoiser(config.backbone, resolve_modalities(config.modalities))
     backbone = load_file(args.old / "model.safetensors")
     features = config.backbone.feature_dim
     for name, columns in (("input_proj", slice(0, features)), ("history_mlp.fc1", slice(0, features))):

@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     from omg_core.data import WindowDataset
     from omg_core.diffusion import HISTORY_KEY
     from omg_core.diffusion.schedule import CosineSchedule
-    from omg_core.model.conditioning import Condition
+    from omg_core.conditioning import Condition
     from omg_core.model.pretrained import load_pretrained
     from omg_core.plugins import get_modality
     from omg_core.runtime.pipeline import DEFAULT_MODEL_DIR
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(args.seed)
     model, normalizer, _ = load_pretrained(args.model or DEFAULT_MODEL_DIR)
     model.eval()
-    model.add_modality("vision")  # fresh encoder + gated projector (gate 0.05)
+    model.add_modality(get_modality("vision"))  # fresh encoder + gated projector (gate 0.05)
     spec, config = get_modality("vision"), model.modality_configs["vision"]
     dataset = WindowDataset(args.data, split="val")
     picks = np.linspace(0, len(dataset) - 1, args.windows).round().astype(int)

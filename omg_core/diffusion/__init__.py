@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from omg_core.conditioning import HISTORY_KEY  # re-exported: the history key is shared vocabulary
 from omg_core.diffusion.guidance import (
     DEFAULT_GUIDANCE_SCALE,
-    HISTORY_KEY,
     GlobalGuidanceConfig,
     Guidance,
     GuidanceConfig,

@@ -40,10 +40,10 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from omg_core.conditioning import ModelInputError
 from omg_core.diffusion.schedule import CosineSchedule
 from omg_core.diffusion.scheduler import official_timesteps
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import ModelInputError
 
 __all__ = ["DPMSolverMultistepScheduler", "DPMSpacing", "solver_timesteps"]
 

@@ -2,7 +2,7 @@
 
 A *branch* is one denoiser prediction in which a chosen set of modalities is
 kept and every other modality goes through the null path
-(:func:`omg_core.model.conditioning.drop`, mask = False). The motion history
+(:func:`omg_core.conditioning.drop`, mask = False). The motion history
 is always kept: it is the model's state, not a guidable modality.
 
 Modes (paper, app. "Classifier-Free Guidance and Composition"):
@@ -28,9 +28,9 @@ import torch
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter
 from torch import Tensor
 
+from omg_core.conditioning import HISTORY_KEY, Condition, ModelInputError, drop
 from omg_core.diffusion.schedule import as_timestep_batch
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import Condition, ModelInputError, drop
 
 __all__ = [
     "HISTORY_KEY",
@@ -44,9 +44,6 @@ __all__ = [
     "Guidance",
 ]
 
-# Name under which the motion history may travel in a conditions dict: it is
-# repeated for every branch like a modality but never dropped or guided.
-HISTORY_KEY = "history"
 # The paper's global scale for single-modality generation.
 DEFAULT_GUIDANCE_SCALE = 2.5
 

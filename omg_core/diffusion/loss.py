@@ -7,8 +7,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from omg_core.conditioning import ModelInputError
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import ModelInputError
 
 __all__ = ["x0_mse"]
 

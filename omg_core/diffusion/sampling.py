@@ -11,10 +11,10 @@ from collections.abc import Callable, Mapping, Sequence
 import torch
 from torch import Tensor
 
+from omg_core.conditioning import Condition, ModelInputError
 from omg_core.diffusion.guidance import Guidance, ModelFn
 from omg_core.diffusion.scheduler import DDIMScheduler
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import Condition, ModelInputError
 
 __all__ = ["SamplingCallback", "X0Projection", "X0Range", "clip_x0", "ddim_sample"]
 

@@ -19,8 +19,8 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
+from omg_core.conditioning import ModelInputError
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import ModelInputError
 
 __all__ = ["CosineSchedule", "ScheduleConfig", "as_timestep_batch"]
 

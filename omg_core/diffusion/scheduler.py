@@ -36,9 +36,9 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from omg_core.conditioning import ModelInputError
 from omg_core.diffusion.schedule import CosineSchedule
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import ModelInputError
 
 __all__ = ["DDIMScheduler", "TimestepSpacing", "official_timesteps", "official_respaced_alphas_cumprod"]
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from omg_core.model.adapters import AdaLNAdapter, ContextProjector, FiLMAdapter, FrameAdapter, zero_module
-from omg_core.model.conditioning import (
+# The conditioning vocabulary is defined in omg_core.conditioning; re-exported for ``from omg_core.model import ...``.
+from omg_core.conditioning import (
     ADALN_CHUNKS,
     FILM_CHUNKS,
     Condition,
@@ -12,6 +12,7 @@ from omg_core.model.conditioning import (
     ModelInputError,
     drop,
 )
+from omg_core.model.adapters import AdaLNAdapter, ContextProjector, FiLMAdapter, FrameAdapter, zero_module
 from omg_core.model.config import PRESETS, MotionDiTConfig
 from omg_core.model.dit import ContextCache, MotionDiT, MotionDiTBlock
 from omg_core.model.layers import weight_decay_groups

@@ -1,12 +1,12 @@
 """Adapters: what a modality plugin's ``build_adapter()`` returns.
 
 - :class:`FiLMAdapter` / :class:`AdaLNAdapter` turn per-frame features [B,H,Din] into a
-  :class:`~omg_core.model.conditioning.FrameModulation`. Their last linear layer is
+  :class:`~omg_core.conditioning.FrameModulation`. Their last linear layer is
   zero-initialized, so a freshly added adapter emits all-zero parameters, which the
   backbone applies as the exact identity: adding a modality leaves a trained model's
   output bit-identical until the adapter has trained.
 - :class:`ContextProjector` maps a context modality's encoder output [B,N,Din] to
-  :class:`~omg_core.model.conditioning.ContextTokens` of the backbone's width, optionally
+  :class:`~omg_core.conditioning.ContextTokens` of the backbone's width, optionally
   with a learnable gate: the tokens then get their own gated cross-attention.
 """
 
@@ -19,8 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from omg_core.errors import ConfigError
-from omg_core.model.conditioning import (
+from omg_core.conditioning import (
     ADALN_CHUNKS,
     FILM_CHUNKS,
     Condition,
@@ -28,6 +27,7 @@ from omg_core.model.conditioning import (
     FrameModulation,
     ModelInputError,
 )
+from omg_core.errors import ConfigError
 
 __all__ = [
     "AdaLNAdapter",
@@ -152,7 +152,7 @@ class ContextProjector(nn.Module):
     at a comparable scale). With ``gate_init`` set, the tokens carry a learnable scalar gate
     (an ``nn.Parameter`` starting at ``gate_init``): the backbone then attends to them in a
     separate cross-attention whose output the gate scales (see
-    :class:`~omg_core.model.conditioning.ContextTokens`). The paper uses gate_init = 0.05 for
+    :class:`~omg_core.conditioning.ContextTokens`). The paper uses gate_init = 0.05 for
     vision, "so that visual conditioning is active from the start of finetuning"; ``None``
     means no gate (the tokens join the shared cross-attention).
     """

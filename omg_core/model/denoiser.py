@@ -8,27 +8,35 @@ looks at a modality's name to decide what to do: the interface declared by the
 spec picks the path (context tokens or frame modulation).
 
 Conditions arrive as ``{name: Condition}``; the motion history travels under
-:data:`~omg_core.diffusion.guidance.HISTORY_KEY` (``"history"``) with value
+:data:`~omg_core.conditioning.HISTORY_KEY` (``"history"``) with value
 ``[B,L,125]`` so that batched guidance can repeat it like any other input.
+
+The denoiser is given its modalities' specs; it never asks the global plugin
+registry. Resolve names or config dicts with
+:func:`omg_core.plugins.resolve_modalities` where the model is built::
+
+    OMGDenoiser("tiny", resolve_modalities(["text", {"kind": "audio", "dropout": 0.2}]))
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+from typing import Union
 
 import torch
 from torch import Tensor, nn
 
-from omg_core.diffusion.guidance import HISTORY_KEY
+from omg_core.conditioning import HISTORY_KEY, Condition, ContextTokens, FrameModulation, ModelInputError, drop
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import Condition, ContextTokens, FrameModulation, ModelInputError, drop
 from omg_core.model.config import MotionDiTConfig
 from omg_core.model.dit import ContextCache, MotionDiT
 from omg_core.model.layers import weight_decay_groups
-from omg_core.plugins.manager import get_modality, parse_modality_config
 from omg_core.plugins.spec import ModalityConfig, ModalityModule, ModalitySpec
 
-__all__ = ["OMGDenoiser", "EncodedConditions"]
+__all__ = ["OMGDenoiser", "EncodedConditions", "ModalityBinding"]
+
+ModalityBinding = Union[ModalitySpec, tuple[ModalitySpec, ModalityConfig]]
+"""A modality as the denoiser takes it: its spec (default config) or ``(spec, config)``."""
 
 
 class EncodedConditions:
@@ -51,22 +59,22 @@ class OMGDenoiser(nn.Module):
 
     Args:
         backbone: the backbone config (or a preset name such as ``"tiny"``).
-        modalities: modality configs (instances, or dicts / names resolved through the
-            plugin registry); each is built with its spec's ``build_module``.
+        modalities: the modalities' specs, each alone (its default config) or as
+            ``(spec, config)``; each is built with its spec's ``build_module``.
+            :func:`omg_core.plugins.resolve_modalities` turns names and config
+            dicts into these through the plugin registry.
     """
 
-    def __init__(
-        self,
-        backbone: MotionDiTConfig | str,
-        modalities: Iterable[ModalityConfig | Mapping | str] = (),
-    ) -> None:
+    def __init__(self, backbone: MotionDiTConfig | str, modalities: Iterable[ModalityBinding] = ()) -> None:
         super().__init__()
         config = MotionDiTConfig.from_preset(backbone) if isinstance(backbone, str) else backbone
         self.backbone = MotionDiT(config)
         self.modality_modules = nn.ModuleDict()
         self.modality_configs: dict[str, ModalityConfig] = {}
+        self.modality_specs: dict[str, ModalitySpec] = {}
         for modality in modalities:
-            self.add_modality(modality)
+            spec, modality_config = modality if isinstance(modality, tuple) else (modality, None)
+            self.add_modality(spec, modality_config)
 
     # ----------------------------------------------------------------- structure
 
@@ -79,23 +87,35 @@ class OMGDenoiser(nn.Module):
         return list(self.modality_configs)
 
     def spec(self, name: str) -> ModalitySpec:
-        return get_modality(name)
+        """The spec this model was built with for modality ``name``."""
+        self._check_known(name)
+        return self.modality_specs[name]
 
-    def add_modality(self, modality: ModalityConfig | Mapping | str) -> ModalityModule:
+    def add_modality(self, spec: ModalitySpec, config: ModalityConfig | None = None) -> ModalityModule:
         """Attach a modality: its encoder and (zero-initialized) adapter join this model.
 
-        Attaching to a trained backbone leaves the model's output unchanged until the
-        adapter trains, because every adapter's last layer starts at zero.
+        ``config`` defaults to the spec's default config. Attaching to a trained backbone
+        leaves the model's output unchanged until the adapter trains, because every
+        adapter's last layer starts at zero.
         """
-        config = _resolve_config(modality)
+        if not isinstance(spec, ModalitySpec):
+            raise ConfigError(
+                f"OMGDenoiser: expected a ModalitySpec or (spec, config), got {type(spec).__name__} {spec!r}; "
+                "resolve modality names and config dicts with omg_core.plugins.resolve_modalities"
+            )
+        config = spec.default_config() if config is None else config
+        if not isinstance(config, spec.config_class):
+            raise ConfigError(
+                f"modality {spec.name!r}: expected a {spec.config_class.__name__}, got {type(config).__name__}"
+            )
         name = config.kind
         if name in self.modality_configs:
             raise ConfigError(f"modality {name!r} is already part of this model")
-        spec = get_modality(name)
         module = spec.build_module(config, self.config.hidden_dim, self.config.num_layers)
         param = next(self.backbone.parameters())
         self.modality_modules[name] = module.to(device=param.device, dtype=param.dtype)
         self.modality_configs[name] = config
+        self.modality_specs[name] = spec
         return module
 
     def freeze_backbone(self) -> int:
@@ -180,21 +200,6 @@ class OMGDenoiser(nn.Module):
         """x0_hat [B,H,F]: the ``model_fn`` signature guidance and samplers call."""
         return self.denoise(x_t, t, self.encode_conditions(conditions), frame_valid=frame_valid)
 
-    # --------------------------------------------------------------- checkpoints
-
-    def save_pretrained(self, directory, **kwargs):  # noqa: ANN001, ANN201 - see pretrained.save_pretrained
-        """Write this model as a checkpoint directory (:func:`omg_core.model.pretrained.save_pretrained`)."""
-        from omg_core.model.pretrained import save_pretrained  # pretrained imports this module
-
-        return save_pretrained(self, directory, **kwargs)
-
-    @classmethod
-    def from_pretrained(cls, path_or_id, *, device="cpu") -> "OMGDenoiser":  # noqa: ANN001
-        """The model of a checkpoint directory or hub id (:func:`omg_core.model.pretrained.load_pretrained`)."""
-        from omg_core.model.pretrained import load_pretrained
-
-        return load_pretrained(path_or_id, device=device)[0]
-
     # ------------------------------------------------------------------- helpers
 
     def null_conditions(self, batch_size: int, names: Sequence[str] | None = None) -> dict[str, Condition]:
@@ -203,7 +208,8 @@ class OMGDenoiser(nn.Module):
         out = {}
         for name in names if names is not None else self.modality_names:
             self._check_known(name)
-            out[name] = self.spec(name).null_condition(self.modality_configs[name], batch_size, self.config.horizon)
+            spec = self.modality_specs[name]
+            out[name] = spec.null_condition(self.modality_configs[name], batch_size, self.config.horizon)
             out[name] = out[name].to(device)
         return out
 
@@ -211,10 +217,4 @@ class OMGDenoiser(nn.Module):
         if name not in self.modality_configs:
             have = ", ".join(self.modality_names) or "none"
             raise ModelInputError(f"condition {name!r} is not a modality of this model (it has: {have})")
-
-
-def _resolve_config(modality: ModalityConfig | Mapping | str) -> ModalityConfig:
-    if isinstance(modality, str):
-        return get_modality(modality).default_config()
-    return parse_modality_config(modality)
 

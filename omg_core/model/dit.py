@@ -33,7 +33,7 @@ from typing import Any, Protocol
 import torch
 from torch import Tensor, nn
 
-from omg_core.model.conditioning import ContextTokens, FrameModulation, ModelInputError
+from omg_core.conditioning import ContextTokens, FrameModulation, ModelInputError
 from omg_core.model.config import MotionDiTConfig
 from omg_core.model.layers import (
     MLP,
@@ -285,7 +285,7 @@ class BlockCache(Protocol):
 class MotionDiT(nn.Module):
     """Diffusion transformer mapping (x_t, t, history, conditions) to x0_hat [B,H,F].
 
-    Conditions arrive only through the two interfaces of :mod:`omg_core.model.conditioning`:
+    Conditions arrive only through the two interfaces of :mod:`omg_core.conditioning`:
     :class:`ContextTokens` (cross-attention) and :class:`FrameModulation` (per-layer FiLM /
     AdaLN). The backbone knows nothing about any particular modality.
     """

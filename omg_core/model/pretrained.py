@@ -39,7 +39,7 @@ from omg_core.model.config import PRESETS, MotionDiTConfig
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.features import FEATURE_CODEC
 from omg_core.motion.normalizer import Normalizer
-from omg_core.plugins.manager import AnyModalityConfig
+from omg_core.plugins.manager import AnyModalityConfig, resolve_modalities
 
 __all__ = [
     "CONFIG_NAME",
@@ -295,7 +295,7 @@ def load_pretrained(
     directory = resolve_checkpoint_dir(path_or_id)
     verify_checksums(directory, what="checkpoint")
     config = read_checkpoint_config(directory)
-    model = OMGDenoiser(config.backbone, config.modalities)
+    model = OMGDenoiser(config.backbone, resolve_modalities(config.modalities))
     _load_into(model.backbone, directory / MODEL_WEIGHTS_NAME)
     for name, module in model.modality_modules.items():
         _load_into(module, directory / MODALITY_DIR / f"{name}.safetensors")

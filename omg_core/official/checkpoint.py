@@ -30,7 +30,7 @@ from omg_core.motion.features import FEATURE_DIM
 from omg_core.motion.normalizer import Normalizer
 from omg_core.official.experiments import OfficialExperiment, official_experiment
 from omg_core.official.keys import backbone_from_official, backbone_to_official
-from omg_core.plugins.manager import get_modality, list_modalities
+from omg_core.plugins.manager import get_modality, list_modalities, resolve_modalities
 from omg_core.plugins.spec import ModalitySpec, OfficialKeys
 
 __all__ = [
@@ -290,7 +290,7 @@ def import_official(
                 f"{path}: --exp {experiment.name} was trained {'with' if experiment.frame_modalities else 'without'} "
                 f"audio and human reference, but the checkpoint has {have}; choose the experiment it was trained with"
             )
-    model = OMGDenoiser(backbone_config, configs)
+    model = OMGDenoiser(backbone_config, resolve_modalities(configs))
     expected = _expected_official(model, present)
     problems: list[str] = []
     for key, tensor in expected.items():

@@ -25,13 +25,13 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from omg_core.conditioning import Condition, ContextTokens, FrameModulation
+from omg_core.diffusion.scheduler import official_respaced_alphas_cumprod, official_timesteps
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import Condition, ContextTokens, FrameModulation
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.features import FEATURE_DIM
 from omg_core.motion.normalizer import Normalizer
 from omg_core.official.checkpoint import _check_exportable, _modality_keys
-from omg_core.diffusion.scheduler import official_respaced_alphas_cumprod, official_timesteps
 
 __all__ = ["EXPORT_METADATA_KEY", "OfficialStepGraph", "export_official_onnx", "official_export_metadata"]
 

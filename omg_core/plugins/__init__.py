@@ -37,6 +37,8 @@ from omg_core.plugins.manager import (
     pm,
     register_plugin,
     reset_plugins,
+    resolve_modalities,
+    resolve_modality,
     unregister_plugin,
 )
 from omg_core.plugins.spec import (
@@ -83,6 +85,8 @@ __all__ = [
     "pm",
     "register_plugin",
     "reset_plugins",
+    "resolve_modalities",
+    "resolve_modality",
     "unregister_plugin",
     "validate_modality_name",
     "validate_modality_spec",

@@ -27,7 +27,7 @@ import json
 import logging
 import os
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
@@ -59,6 +59,8 @@ __all__ = [
     "pm",
     "register_plugin",
     "reset_plugins",
+    "resolve_modalities",
+    "resolve_modality",
     "unregister_plugin",
 ]
 
@@ -561,6 +563,29 @@ def modality_provider(name: str) -> PluginInfo:
     get_modality(name)
     with _lock:
         return _state.plugins[_state.modalities[name][1].plugin]
+
+
+def resolve_modality(modality: ModalitySpec | ModalityConfig | Mapping[str, Any] | str) -> tuple[ModalitySpec, ModalityConfig]:
+    """``(spec, config)`` of a modality given by name, config dict / instance or spec, through the registry.
+
+    This is where names become specs: the denoiser takes the result
+    (``OMGDenoiser(backbone, resolve_modalities([...]))``) and never asks the registry itself.
+    A name gets the spec's default config; a spec passed in is used as given.
+    """
+    if isinstance(modality, ModalitySpec):
+        return modality, modality.default_config()
+    if isinstance(modality, str):
+        spec = get_modality(modality)
+        return spec, spec.default_config()
+    config = parse_modality_config(modality)
+    return get_modality(config.kind), config
+
+
+def resolve_modalities(
+    modalities: Iterable[ModalitySpec | ModalityConfig | Mapping[str, Any] | str],
+) -> list[tuple[ModalitySpec, ModalityConfig]]:
+    """:func:`resolve_modality` of each, in order."""
+    return [resolve_modality(modality) for modality in modalities]
 
 
 def parse_modality_config(data: ModalityConfig | Mapping[str, Any] | str | bytes) -> ModalityConfig:

@@ -8,7 +8,7 @@ modality has to provide:
 * what it is: :attr:`~ModalitySpec.name`, :attr:`~ModalitySpec.interface`
   (``"context"`` tokens or ``"frame"``-aligned modulation) and a typed pydantic
   config (:attr:`~ModalitySpec.config_class`, a :class:`ModalityConfig`);
-* how raw input becomes a batched :class:`~omg_core.model.conditioning.Condition`
+* how raw input becomes a batched :class:`~omg_core.conditioning.Condition`
   (:meth:`~ModalitySpec.preprocess`, :meth:`~ModalitySpec.collate`) and what an
   absent modality feeds (:meth:`~ModalitySpec.null_condition`);
 * which trainable modules turn a Condition into what the backbone consumes
@@ -38,8 +38,8 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from torch import nn
 
+from omg_core.conditioning import Condition, ContextTokens, FrameModulation
 from omg_core.errors import OMGError, PluginError
-from omg_core.model.conditioning import Condition, ContextTokens, FrameModulation
 
 __all__ = [
     "INTERFACES",

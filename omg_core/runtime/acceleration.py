@@ -62,17 +62,18 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
-from omg_core.diffusion.guidance import HISTORY_KEY, Guidance, GuidancePlan
-from omg_core.diffusion.sampling import X0Projection
-from omg_core.diffusion.samplers import Scheduler
-from omg_core.diffusion.scheduler import DDIMScheduler
-from omg_core.errors import ConfigError
-from omg_core.model.conditioning import (
+from omg_core.conditioning import (
+    HISTORY_KEY,
     Condition,
     FrameModulation,
     ModelInputError,
     drop,
 )
+from omg_core.diffusion.guidance import Guidance, GuidancePlan
+from omg_core.diffusion.samplers import Scheduler
+from omg_core.diffusion.sampling import X0Projection
+from omg_core.diffusion.scheduler import DDIMScheduler
+from omg_core.errors import ConfigError
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.dit import BlocksFn, MotionDiT, StepContext, combine_modulations
 

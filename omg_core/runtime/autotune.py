@@ -47,10 +47,10 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from omg_core._version import __version__
-from omg_core.diffusion.guidance import HISTORY_KEY, Guidance
+from omg_core.conditioning import HISTORY_KEY, Condition
+from omg_core.diffusion.guidance import Guidance
 from omg_core.diffusion.scheduler import DDIMScheduler
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import Condition
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler, expand_branches
 

@@ -56,9 +56,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
 from omg_core._version import __version__
-from omg_core.diffusion.guidance import DEFAULT_GUIDANCE_SCALE, HISTORY_KEY, Guidance
+from omg_core.conditioning import HISTORY_KEY, Condition
+from omg_core.diffusion.guidance import DEFAULT_GUIDANCE_SCALE, Guidance
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import Condition
 from omg_core.model.config import PRESETS
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.runtime.acceleration import (
@@ -74,6 +74,7 @@ from omg_core.runtime.bench_modality import (  # noqa: F401 - BenchTextSpec re-e
     BenchTextSpec,
     bench_modality,
 )
+from omg_core.plugins.manager import resolve_modalities
 from omg_core.runtime.quality import QualityRow
 
 __all__ = [
@@ -335,7 +336,7 @@ def run_bench(
         else:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)
-                denoiser = OMGDenoiser(preset, [BenchTextConfig()]).to(device).eval()
+                denoiser = OMGDenoiser(preset, resolve_modalities([BenchTextConfig()])).to(device).eval()
             tokens = text_tokens
             generator = torch.Generator().manual_seed(seed + 1)
             conditions = {

@@ -16,9 +16,9 @@ import torch
 from pydantic import Field
 from torch import nn
 
+from omg_core.conditioning import Condition, ContextTokens
 from omg_core.diffusion.guidance import DEFAULT_GUIDANCE_SCALE
 from omg_core.model.adapters import ContextProjector
-from omg_core.model.conditioning import Condition, ContextTokens
 from omg_core.plugins.spec import ConditionError, ModalityConfig, ModalitySpec
 
 __all__ = ["BENCH_MODALITY", "BenchTextConfig", "BenchTextSpec", "bench_modality"]

@@ -47,9 +47,8 @@ import torch
 from torch import Tensor, nn
 
 from omg_core._version import __version__
-from omg_core.diffusion.guidance import HISTORY_KEY
+from omg_core.conditioning import HISTORY_KEY, Condition
 from omg_core.errors import CheckpointError, ConfigError, OMGError
-from omg_core.model.conditioning import Condition
 from omg_core.model.config import MotionDiTConfig
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.features import FEATURE_CODEC

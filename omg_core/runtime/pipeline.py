@@ -41,15 +41,16 @@ import torch
 
 from omg_core import limits
 from omg_core._version import __version__
+from omg_core.conditioning import Condition
 from omg_core.diffusion.guidance import (
     DEFAULT_GUIDANCE_SCALE,
     HISTORY_KEY,
     Guidance,
     ModalityGuidanceConfig,
 )
+from omg_core.diffusion.samplers import SamplerConfig, make_scheduler, sampler_config
 from omg_core.diffusion.sampling import clip_x0 as clamp_to_range
 from omg_core.errors import CheckpointError, ConfigError, MotionFormatError
-from omg_core.model.conditioning import Condition
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import CheckpointConfig
 from omg_core.motion import features
@@ -57,7 +58,6 @@ from omg_core.motion.g1 import G1, QPOS_DIM
 from omg_core.motion.io import Motion, save_motion
 from omg_core.motion.normalizer import Normalizer
 from omg_core.plugins.manager import UnknownModalityError, get_modality
-from omg_core.diffusion.samplers import SamplerConfig, make_scheduler, sampler_config
 from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler
 from omg_core.runtime.profiles import PROFILES, SamplingProfile, sampling_profile
 from omg_core.runtime.streaming import (

@@ -45,8 +45,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from omg_core.conditioning import Condition
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import Condition
 from omg_core.plugins.spec import ModalityConfig, ModalitySpec
 
 __all__ = [

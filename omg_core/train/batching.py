@@ -10,7 +10,7 @@ The batch contract (``omg_core.data.WindowDataset``): ``history`` [B,L,125] and
   optional bool ``NAME_mask`` [B]: each valid sample goes through the spec's
   ``preprocess``, invalid ones (mask False, ``None`` or ``""``) get the spec's
   null condition, and ``collate`` batches them; the mask is then ANDed in
-  through the one drop path (``omg_core.model.conditioning.drop``).
+  through the one drop path (``omg_core.conditioning.drop``).
 
 A modality of the model that the batch lacks is **derived from the motion**
 when its spec implements ``from_motion`` (a proxy computed from the window's
@@ -30,9 +30,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from omg_core.diffusion.guidance import HISTORY_KEY
+from omg_core.conditioning import HISTORY_KEY, Condition, ModelInputError, drop
 from omg_core.errors import PluginError
-from omg_core.model.conditioning import Condition, ModelInputError, drop
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.normalizer import Normalizer
 from omg_core.plugins.spec import MotionWindow, derives_from_motion, validate_derived_condition

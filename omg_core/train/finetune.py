@@ -87,9 +87,9 @@ def prepare_finetune(
     overrides = dict(modality_overrides or {})
     added = modality not in model.modality_names
     if added:
-        config = spec.config_class.model_validate({**overrides, "kind": modality}) if overrides else modality
+        config = spec.config_class.model_validate({**overrides, "kind": modality}) if overrides else None
         try:
-            model.add_modality(config)
+            model.add_modality(spec, config)
         except ValueError as exc:
             raise ConfigError(f"modality {modality!r}: invalid config overrides {overrides}: {exc}") from exc
     elif overrides:

@@ -47,12 +47,12 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 
-from omg_core.diffusion.guidance import HISTORY_KEY
+from omg_core.conditioning import HISTORY_KEY, Condition, drop
 from omg_core.diffusion.loss import x0_mse
 from omg_core.diffusion.schedule import CosineSchedule
 from omg_core.errors import CheckpointError, ConfigError, OMGError, ResumeMismatchError
+from omg_core.fileio import atomic_write
 from omg_core.locking import DirectoryLock
-from omg_core.model.conditioning import Condition, drop
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import (
     CONFIG_NAME,
@@ -61,8 +61,8 @@ from omg_core.model.pretrained import (
     NORMALIZER_NAME,
     save_pretrained,
 )
-from omg_core.fileio import atomic_write
 from omg_core.motion.normalizer import Normalizer
+from omg_core.plugins.manager import resolve_modalities
 from omg_core.train.batching import ConditionBuilder, FeatureRenormalizer
 from omg_core.train.checkpointing import (
     TrainingCheckpoint,
@@ -417,7 +417,7 @@ class Trainer:
             }
         else:
             if model is None:
-                model = OMGDenoiser(config.backbone_config(), config.modality_config_dicts())
+                model = OMGDenoiser(config.backbone_config(), resolve_modalities(config.modality_config_dicts()))
             default_normalizer = data_normalizer
         model_normalizer = normalizer if normalizer is not None else default_normalizer
         self.model: OMGDenoiser = model.to(self.device)

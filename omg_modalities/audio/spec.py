@@ -34,8 +34,8 @@ import torch.nn.functional as F
 from pydantic import Field
 from torch import Tensor, nn
 
+from omg_core.conditioning import Condition
 from omg_core.model.adapters import FiLMAdapter, FrameEmbedder, PerLayerFiLMAdapter
-from omg_core.model.conditioning import Condition
 from omg_core.plugins.spec import ConditionError, ModalityConfig, ModalitySpec, OfficialKeys
 from omg_modalities.audio.features import (
     FEATURE_DIM,

@@ -8,8 +8,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from omg_core.conditioning import Condition
 from omg_core.model.adapters import AdaLNAdapter, FiLMAdapter, FrameEmbedder, PerLayerFiLMAdapter
-from omg_core.model.conditioning import Condition
 from omg_core.plugins.spec import ConditionError, ModalitySpec, OfficialKeys
 from omg_modalities.human_ref.canonical import FEATURE_DIM, human_anchor_qpos, human_ref_features
 from omg_modalities.human_ref.config import HumanRefConfig

@@ -8,8 +8,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from omg_core.conditioning import Condition
 from omg_core.model.adapters import AdaLNAdapter, FiLMAdapter, FrameMLPEncoder
-from omg_core.model.conditioning import Condition
 from omg_core.plugins.spec import ConditionError, ModalitySpec, MotionWindow
 from omg_modalities.pico.canonical import FEATURE_DIM, pico_features
 from omg_modalities.pico.config import PicoConfig

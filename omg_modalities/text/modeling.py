@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from omg_core.model.conditioning import Condition, ContextTokens
+from omg_core.conditioning import Condition, ContextTokens
 from omg_core.plugins import ConditionError
 from omg_modalities.text.frozen import FrozenTextEncoder, TextEncoderError, load_frozen_encoder
 

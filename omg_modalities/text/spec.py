@@ -9,8 +9,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from omg_core.conditioning import Condition
 from omg_core.model.adapters import ContextProjector
-from omg_core.model.conditioning import Condition
 from omg_core.plugins import ConditionError, ModalitySpec, OfficialKeys
 from omg_modalities.text.config import TextConfig
 from omg_modalities.text.frozen import looks_like_path, load_tokenizer

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from omg_core.model.conditioning import Condition, ContextTokens, ModelInputError
+from omg_core.conditioning import Condition, ContextTokens, ModelInputError
 from omg_core.model.layers import MLP
 from omg_modalities.vision.config import VisionConfig
 from omg_modalities.vision.preprocess import COMMAND_KEY

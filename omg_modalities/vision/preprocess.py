@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from omg_core.model.conditioning import Condition
+from omg_core.conditioning import Condition
 from omg_core.plugins.spec import ConditionError
 from omg_modalities.vision.config import VisionConfig
 

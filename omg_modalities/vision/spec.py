@@ -9,8 +9,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from omg_core.conditioning import Condition
 from omg_core.model.adapters import ContextProjector
-from omg_core.model.conditioning import Condition
 from omg_core.plugins.spec import ConditionError, ModalitySpec
 from omg_modalities.vision.config import VisionConfig
 from omg_modalities.vision.encoder import PatchEncoder

@@ -146,11 +146,12 @@ def _model(name: str, sealed: bool) -> Callable[[Path, Path], tuple[Path, Callab
         import torch
 
         from omg_core.model.denoiser import OMGDenoiser
+        from omg_core.plugins import resolve_modalities
         from omg_core.model.pretrained import load_pretrained, save_pretrained
         from omg_core.motion.normalizer import Normalizer
 
         torch.manual_seed(0)
-        folder = save_pretrained(OMGDenoiser("tiny", ["human_ref"]), work / "model",
+        folder = save_pretrained(OMGDenoiser("tiny", resolve_modalities(["human_ref"])), work / "model",
                                  normalizer=Normalizer(np.zeros(125), np.ones(125)))
         if not sealed:  # no hashes: the parsers behind them are what is fuzzed
             (folder / "SHA256SUMS").unlink()

@@ -190,10 +190,11 @@ import sys, numpy as np, torch
 from omg_core.motion.normalizer import Normalizer
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import save_pretrained
+from omg_core.plugins import resolve_modalities
 torch.manual_seed(0)
 normalizer = Normalizer(np.linspace(0, 1, 125), np.linspace(1, 2, 125), count=7,
                         low=np.full(125, -3.0), high=np.full(125, 3.0))
-save_pretrained(OMGDenoiser("tiny", ["human_ref"]), sys.argv[1], normalizer=normalizer, metadata={"a": 1, "b": 2})
+save_pretrained(OMGDenoiser("tiny", resolve_modalities(["human_ref"])), sys.argv[1], normalizer=normalizer, metadata={"a": 1, "b": 2})
 """
 
 

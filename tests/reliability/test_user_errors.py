@@ -17,9 +17,10 @@ import torch
 from conftest import REPO, TRAIN_ARGS, assert_user_error, build_args, omg_command, omg_env, tree_bytes
 from torch import nn
 
+from omg_core.conditioning import Condition
 from omg_core.model.adapters import FiLMAdapter
-from omg_core.model.conditioning import Condition
 from omg_core.plugins import ModalityConfig, ModalitySpec
+from omg_core.plugins import resolve_modalities
 
 # --------------------------------------------------------------------------- a plugin with bugs
 
@@ -80,7 +81,7 @@ def buggy_model(tmp_path):
 
     with registered_modality(BadWidth()), registered_modality(Interrupter()):
         torch.manual_seed(0)
-        model = OMGDenoiser("tiny", ["badwidth", "interrupter"])
+        model = OMGDenoiser("tiny", resolve_modalities(["badwidth", "interrupter"]))
         yield save_pretrained(model, tmp_path / "buggy", normalizer=Normalizer(np.zeros(125), np.ones(125)))
 
 

@@ -8,8 +8,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from omg_core.conditioning import Condition
 from omg_core.model.adapters import FiLMAdapter, FrameMLPEncoder
-from omg_core.model.conditioning import Condition
 from omg_core.plugins.spec import ConditionError, ModalitySpec, MotionWindow
 from omg_waypoint.config import WaypointConfig
 from omg_waypoint.waypoints import (
