@@ -24,12 +24,21 @@ from pathlib import Path
 
 from omg_core.errors import CheckpointCorruptError
 
-__all__ = ["CHECKSUMS_NAME", "file_sha256", "verified_once", "verify_checksums", "write_checksums"]
+__all__ = [
+    "CHECKSUMS_NAME",
+    "file_record",
+    "file_sha256",
+    "quick_sha256",
+    "verified_once",
+    "verify_checksums",
+    "write_checksums",
+]
 
 CHECKSUMS_NAME = "SHA256SUMS"
 _LINE = re.compile(r"^([0-9a-f]{64}) [ *](.+)$")
 _VERIFIED: set[tuple[str, int, int, int, str]] = set()
 _LOCK = threading.Lock()
+_QUICK_BYTES = 1 << 20
 
 
 def file_sha256(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
@@ -39,6 +48,23 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 22) -> str:
         while block := handle.read(chunk):
             digest.update(block)
     return digest.hexdigest()
+
+
+def quick_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of (size, first MiB, last MiB): catches truncation and most damage without reading everything."""
+    size = os.stat(path).st_size
+    digest = hashlib.sha256(str(size).encode("ascii"))
+    with open(path, "rb") as handle:
+        digest.update(handle.read(_QUICK_BYTES))
+        if size > _QUICK_BYTES:
+            handle.seek(max(_QUICK_BYTES, size - _QUICK_BYTES))
+            digest.update(handle.read(_QUICK_BYTES))
+    return digest.hexdigest()
+
+
+def file_record(path: str | os.PathLike) -> dict[str, int | str]:
+    """Size, full and quick SHA-256 of one file, as dataset manifests and ``executed/index.json`` list it."""
+    return {"size": os.stat(path).st_size, "sha256": file_sha256(path), "quick_sha256": quick_sha256(path)}
 
 
 def _identity(path: Path, sha256: str) -> tuple[str, int, int, int, str]:

@@ -54,7 +54,7 @@ from omg_core.sim.reference import sample_qpos_at
 
 if TYPE_CHECKING:
     from omg_core.sim.reference import Reference
-    from omg_core.sim.trackers import Action
+    from omg_core.sim.action import Action
 
 __all__ = ["HolosomaConfig", "HolosomaWBTTracker", "package_model_path", "omg_register_trackers", "WBT_LAYOUT"]
 

@@ -11,7 +11,7 @@ import pytest
 from omg_core.cli.main import main
 from omg_core.data.store import DatasetStore
 from omg_core.motion.io import Motion, load_motion, save_motion
-from omg_core.sim.filter import ExecutedTrajectories, FilterConfig, filter_dataset
+from omg_core.data.filter import ExecutedTrajectories, FilterConfig, filter_dataset
 
 REAL_CLIPS = ("B_HandsUp", "M_ShortMove14")
 DROPPED = "g1-moves/B_HandsUp_dropped"

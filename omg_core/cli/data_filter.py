@@ -1,4 +1,4 @@
-"""``omg data filter``: the sim-in-the-loop filter over a built dataset (see :mod:`omg_core.sim.filter`)."""
+"""``omg data filter``: the sim-in-the-loop filter over a built dataset (see :mod:`omg_core.data.filter`)."""
 
 from __future__ import annotations
 
@@ -94,7 +94,7 @@ def filter_command(
     )
 
     from omg_core.errors import ConfigError
-    from omg_core.sim.filter import FilterConfig, FilterError, filter_dataset
+    from omg_core.data.filter import FilterConfig, FilterError, filter_dataset
 
     try:
         config = FilterConfig(

@@ -298,11 +298,11 @@ def devices(
 ) -> None:
     """The headset and controller poses a G1 performing this motion would have, as a Pico recording.
 
-    The devices are G1 *proxies* (omg_core.eval.proxy_devices: headset on the head, controllers at the
+    The devices are G1 *proxies* (omg_core.motion.proxy_devices: headset on the head, controllers at the
     palms), at 30 FPS, in the format `omg generate --pico` and `load_pico_keypoints` read.
     """
     from omg_core.errors import ConfigError
-    from omg_core.eval.proxy_devices import proxy_device_poses
+    from omg_core.motion.proxy_devices import proxy_device_poses
     from omg_core.fileio import atomic_path, check_output_file
     from omg_core.motion.g1 import G1
     from omg_core.motion.io import load_motion

@@ -55,6 +55,7 @@ from omg_core.errors import InputFileError, OMGError, UntrustedFileError
 from omg_core.fileio import check_replaceable, fsync_directory, preallocate, replace_directory
 from omg_core.fileio import write_json_atomic as _write_json
 from omg_core.fileio import write_npy_atomic as _write_npy
+from omg_core.integrity import file_record, quick_sha256  # re-exported: one place for the file hashes
 from omg_core.motion.normalizer import Normalizer
 
 __all__ = [
@@ -101,7 +102,6 @@ SHARD_KINDS: dict[str, tuple[str, int | None]] = {
     "human": ("float32", HUMAN_DIM),
     "human_mask": ("bool", None),
 }
-_QUICK_BYTES = 1 << 20
 
 
 # --------------------------------------------------------------------------- files
@@ -126,25 +126,6 @@ def is_dataset_dir(path: Path) -> bool:
             return False
         return b'"format": "omg-dataset"' in head or b'"format":"omg-dataset"' in head
     return Path(path).name.endswith(".partial") and (Path(path) / "cache").is_dir()
-
-
-def quick_sha256(path: Path) -> str:
-    """SHA-256 of (size, first MiB, last MiB): catches truncation and most damage without reading everything."""
-    size = path.stat().st_size
-    digest = hashlib.sha256(str(size).encode("ascii"))
-    with open(path, "rb") as handle:
-        digest.update(handle.read(_QUICK_BYTES))
-        if size > _QUICK_BYTES:
-            handle.seek(max(_QUICK_BYTES, size - _QUICK_BYTES))
-            digest.update(handle.read(_QUICK_BYTES))
-    return digest.hexdigest()
-
-
-def file_record(path: Path) -> dict[str, Any]:
-    """Size, full and quick SHA-256 of one file, as the manifest lists it."""
-    from omg_core.data.sidecars import file_sha256
-
-    return {"size": path.stat().st_size, "sha256": file_sha256(path), "quick_sha256": quick_sha256(path)}
 
 
 def partial_dir(out: Path) -> Path:

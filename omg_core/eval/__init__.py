@@ -7,8 +7,10 @@
     result = run_eval(EvalConfig(task="text", num_samples=64), "data/g1", model="runs/demo", evaluator="eval/t2m")
     result = run_eval(EvalConfig(task="rollout"), "data/g1", model="runs/demo")   # 16 windows x 30 s of replanning
 
-Submodules load lazily, so ``omg_core.eval.metrics`` (which ``omg_core.sim``
-uses) stays light: importing it pulls in neither transformers nor the simulator.
+Submodules load lazily: importing ``omg_core.eval`` pulls in neither transformers
+nor the simulator. The body-position metrics are defined in
+:mod:`omg_core.motion.metrics` (``omg track`` and the sampler quality check use
+them too); :mod:`omg_core.eval.metrics` re-exports them with the rates and FID.
 See ``docs/evaluation.md``.
 """
 
@@ -28,7 +30,7 @@ _LAZY = {
     "UprightCriteria": "omg_core.eval.rollout",
     "rollout_metrics": "omg_core.eval.rollout",
 }
-_SUBMODULES = ("metrics", "text_metrics", "audio_metrics", "evaluator", "runner", "report", "rollout", "proxy_devices")
+_SUBMODULES = ("metrics", "text_metrics", "audio_metrics", "evaluator", "runner", "report", "rollout")
 
 __all__ = [
     "TASK_COLUMNS",

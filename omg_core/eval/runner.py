@@ -59,8 +59,8 @@ from omg_core._version import __version__
 from omg_core.diffusion.samplers import parse_sampler
 from omg_core.errors import ConfigError, MotionFormatError
 from omg_core.eval import metrics as shared
-from omg_core.eval.proxy_devices import G1_PROXY_DEVICE_FRAMES, proxy_device_poses
 from omg_core.eval.rollout import UprightCriteria, rollout_metrics
+from omg_core.motion.proxy_devices import G1_PROXY_DEVICE_FRAMES, proxy_device_poses
 
 __all__ = [
     "BASELINES",
@@ -92,7 +92,7 @@ MOTIONS_DIR = "motions"
 
 PICO_PROXY_DEVICES = G1_PROXY_DEVICE_FRAMES
 """Where the Pico headset and controllers sit on the G1 (link, offset in its frame, m): defined once in
-:mod:`omg_core.eval.proxy_devices` (``docs/modalities/pico.md``, G1 proxy devices), used both for the pico task's
+:mod:`omg_core.motion.proxy_devices` (``docs/modalities/pico.md``, G1 proxy devices), used both for the pico task's
 inputs and its keypoint error."""
 
 Baseline = Literal["none", "repeat-last"]

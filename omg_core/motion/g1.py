@@ -35,6 +35,7 @@ import torch
 from torch import Tensor
 
 from omg_core.motion.fk import ForwardKinematics, RobotModelError
+from omg_core.motion.qpos import QPOS_DIM
 from omg_core.motion.rotations import quat_rotate
 
 __all__ = [
@@ -120,7 +121,6 @@ BODY_NAMES: tuple[str, ...] = (
 
 NUM_JOINTS = len(JOINT_NAMES)
 NUM_BODIES = len(BODY_NAMES)
-QPOS_DIM = 7 + NUM_JOINTS
 G1_MJCF_ENV = "OMG_G1_MJCF"
 """Environment variable naming the MJCF that ``G1.load()`` uses when no path is given."""
 

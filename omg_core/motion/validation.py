@@ -507,3 +507,4 @@ def validate_qpos(
             values, joint_limits, tolerance=limit_tolerance, clamp=clamp, report=report, source=source, lines=lines
         )
     return values, report
+

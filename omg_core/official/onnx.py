@@ -28,6 +28,7 @@ from torch import Tensor, nn
 from omg_core.conditioning import Condition, ContextTokens, FrameModulation
 from omg_core.diffusion.scheduler import official_respaced_alphas_cumprod, official_timesteps
 from omg_core.errors import ConfigError
+from omg_core.logs import quiet_logger
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.features import FEATURE_DIM
 from omg_core.motion.normalizer import Normalizer
@@ -163,10 +164,8 @@ def export_official_onnx(
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, staging = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
     os.close(fd)
-    from omg_core.runtime.export import _quiet_logger
-
     try:
-        with torch.no_grad(), warnings.catch_warnings(), _quiet_logger("torch.onnx"):
+        with torch.no_grad(), warnings.catch_warnings(), quiet_logger("torch.onnx"):
             warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
             program = torch.onnx.export(
                 graph, tuple(example), None, input_names=names, output_names=["pred"], opset_version=opset,

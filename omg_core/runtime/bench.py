@@ -45,7 +45,6 @@ from __future__ import annotations
 import os
 import platform
 import statistics
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -579,13 +578,3 @@ def format_decision(decision: AutoDecision) -> list[str]:
     header = ["candidate (one CFG call)", "ms", "max |Δ|", "rel RMS", "sample rel RMS", "sample jerk", "in bound", "note"]
     return ["", *_table(header, body)]
 
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m omg_core.runtime.bench`` (same options as ``omg bench``)."""
-    from omg_core.cli.main import main as cli_main
-
-    return cli_main(["bench", *(argv if argv is not None else sys.argv[1:])])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

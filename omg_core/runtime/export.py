@@ -30,14 +30,11 @@ onnxscript, which PyTorch's exporter uses).
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
 import json
-import logging
 import os
 import time
 import warnings
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,6 +46,7 @@ from torch import Tensor, nn
 from omg_core._version import __version__
 from omg_core.conditioning import HISTORY_KEY, Condition
 from omg_core.errors import CheckpointError, ConfigError, OMGError
+from omg_core.logs import quiet_logger
 from omg_core.model.config import MotionDiTConfig
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.features import FEATURE_CODEC
@@ -172,18 +170,6 @@ def condition_inputs(model: OMGDenoiser) -> tuple[bool, bool, bool]:
     device = next(model.parameters()).device
     prepared = GuidedSampler(model).prepare({k: v.to(device) for k, v in conditions.items()})
     return prepared.film is not None, prepared.adaln is not None, prepared.gated_keys is not None
-
-
-@contextlib.contextmanager
-def _quiet_logger(name: str) -> Iterator[None]:
-    """Silence a library logger below ERROR (the exporter logs a line per optional op it cannot register)."""
-    logger = logging.getLogger(name)
-    previous = logger.level
-    logger.setLevel(logging.ERROR)
-    try:
-        yield
-    finally:
-        logger.setLevel(previous)
 
 
 def _prepared_inputs(prepared: PreparedContext) -> dict[str, Tensor]:
@@ -365,7 +351,7 @@ def export_onnx(
     # Only the inputs this model uses are passed (as keywords), so the graph has exactly those inputs.
     kwargs = {name: example[name] for name in input_names}
     try:
-        with torch.no_grad(), warnings.catch_warnings(), _quiet_logger("torch.onnx"):
+        with torch.no_grad(), warnings.catch_warnings(), quiet_logger("torch.onnx"):
             # Exporter-internal notices that say nothing about the user's model.
             warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
             warnings.filterwarnings("ignore", message=r".*(axis name|dynamic axes will not be renamed).*")
@@ -444,7 +430,7 @@ def quantize_onnx(source: str | os.PathLike, out: str | os.PathLike) -> Path:
     from omg_core.fileio import atomic_path
 
     with atomic_path(out) as staging:
-        with _quiet_logger(""):
+        with quiet_logger(""):
             quantize_dynamic(str(source), str(staging), weight_type=QuantType.QInt8)
         model = onnx.load(str(staging))
         del model.metadata_props[:]

@@ -57,6 +57,7 @@ from omg_core.motion import features
 from omg_core.motion.g1 import G1, QPOS_DIM
 from omg_core.motion.io import Motion, save_motion
 from omg_core.motion.normalizer import Normalizer
+from omg_core.motion.qpos import unit_root_qpos
 from omg_core.plugins.manager import UnknownModalityError, get_modality
 from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler
 from omg_core.runtime.profiles import PROFILES, SamplingProfile, sampling_profile
@@ -619,16 +620,7 @@ class OMG:
                 f"history: expected G1 qpos of shape (L, {QPOS_DIM}) (root xyz, root quat wxyz, 29 joints), "
                 f"got {array.shape}"
             )
-        bad = np.argwhere(~np.isfinite(array))
-        if bad.size:
-            frame, column = (int(v) for v in bad[0])
-            raise MotionFormatError(f"history: non-finite value at frame {frame}, column {column}")
-        norms = np.linalg.norm(array[:, 3:7], axis=1)
-        if (norms < 1e-6).any():
-            frame = int(np.flatnonzero(norms < 1e-6)[0])
-            raise MotionFormatError(f"history: frame {frame} has a zero root quaternion (columns 3:7, wxyz)")
-        array = array.copy()
-        array[:, 3:7] /= norms[:, None]
+        array = unit_root_qpos(array, "history")
         length = self.history_len
         if array.shape[0] < length:
             pad = np.repeat(array[:1], length - array.shape[0], axis=0)  # the robot held still before the history

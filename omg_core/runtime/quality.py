@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from omg_core.diffusion.samplers import SamplerConfig
 from omg_core.errors import ConfigError
-from omg_core.eval import metrics as shared
+from omg_core.motion import metrics as shared
 from omg_core.runtime.acceleration import AccelerationConfig
 
 __all__ = ["QualityRow", "QualitySetting", "QUALITY_KEYS", "sampling_quality", "within_tolerance"]

@@ -1,9 +1,15 @@
-"""Sim-in-the-loop filtering of a dataset: execute every clip in MuJoCo, keep those the robot can perform.
+"""Sim-in-the-loop filtering: execute reference clips in MuJoCo, keep those the robot can perform.
 
-    from omg_core.sim.filter import FilterConfig, filter_dataset, ExecutedTrajectories
+    from omg_core.data.filter import FilterConfig, filter_dataset, ExecutedTrajectories
     result = filter_dataset("data/g1", "data/g1-sim", FilterConfig(root_assist=0.3, workers=8))
     result.kept, result.total, result.reason_counts()
     ExecutedTrajectories.open("data/g1-sim").qpos("g1-moves/B_HandsUp")     # (T, 36) executed
+
+This module is the simulator's half and knows nothing of datasets: it executes
+references handed to it by number (:func:`execute_references`), judges each one
+(:func:`clip_verdict`) and writes / reads the ``executed/`` folder. The dataset
+step that composes it with the clip store, ``filter_dataset``, is in
+:mod:`omg_core.data.filter` (``omg data filter``).
 
 This is the paper's filter (sections/data "Simulation-In-The-Loop Filtering",
 app/data_details): every clip's reference is tracked by a tracker over the PD
@@ -32,7 +38,8 @@ everything is there.
 
 Clips run in parallel in a pool of processes started with ``spawn`` (forking
 after torch has started its threads can deadlock the children); each worker
-opens the dataset memory-mapped and compiles the MuJoCo scene once. Trackers
+gets the picklable reference source (the dataset step's opens the dataset
+memory-mapped) and compiles the MuJoCo scene once. Trackers
 from plugins (``omg_register_trackers``) are available in the workers; a
 tracker registered in-process with :func:`~omg_core.sim.register_tracker`
 is only seen with ``workers=1`` (which runs in the calling process).
@@ -50,23 +57,24 @@ import concurrent.futures
 import json
 import multiprocessing
 import os
-import shutil
 import time
-import uuid
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from omg_core.errors import ConfigError, OMGError
-
-if TYPE_CHECKING:
-    from omg_core.data.records import Rejection
-    from omg_core.data.store import DatasetStore
+from omg_core.fileio import preallocate, write_json_atomic
+from omg_core.integrity import file_record
+from omg_core.motion.g1 import G1
+from omg_core.sim.executor import Executor, ExecutorConfig
+from omg_core.sim.falls import FallCriteria
+from omg_core.sim.feasibility import feasibility
+from omg_core.sim.trackers import available_trackers
 
 __all__ = [
     "EXECUTED_DIR",
@@ -77,7 +85,11 @@ __all__ = [
     "FilterConfig",
     "FilterError",
     "FilterResult",
-    "filter_dataset",
+    "ReferenceSource",
+    "check_filter_setup",
+    "clip_verdict",
+    "execute_references",
+    "write_executed",
 ]
 
 EXECUTED_DIR = "executed"
@@ -238,17 +250,16 @@ class FilterResult:
 # --------------------------------------------------------------------------- workers
 
 
+ReferenceSource = Callable[[int], tuple[str, np.ndarray, float]]
+"""``number -> (clip id, reference qpos (T, 36), fps)``; picklable (it travels to the worker processes)."""
+
+
 class _Worker:
-    """One process's dataset (memory-mapped) and executor (scene compiled once)."""
+    """One process's reference source and executor (scene compiled once)."""
 
-    def __init__(self, dataset_root: str, config: dict[str, Any]) -> None:
-        from omg_core.data.store import DatasetStore
-        from omg_core.motion.g1 import G1
-        from omg_core.sim.executor import Executor, ExecutorConfig
-        from omg_core.sim.falls import FallCriteria
-
+    def __init__(self, references: ReferenceSource, config: dict[str, Any]) -> None:
         self.config = FilterConfig.model_validate(config)
-        self.store = DatasetStore.open(dataset_root, verify="none")  # the parent verified it
+        self.references = references
         executor_config = ExecutorConfig(
             criteria=FallCriteria(reject_joint_limits=self.config.reject_joint_limits),
             stop_on_reject=self.config.stop_on_reject,
@@ -256,12 +267,9 @@ class _Worker:
         self.executor = Executor(G1.load(self.config.robot), executor_config)
 
     def run(self, number: int) -> dict[str, Any]:
-        from omg_core.sim.feasibility import feasibility
-
-        config, store = self.config, self.store
-        clip_id = store.clip_ids[number]
-        fps = float(store.clips[number].get("fps", store.fps))
-        reference = np.asarray(store.clip_array("qpos", number), dtype=np.float64)  # (T, 36)
+        config = self.config
+        clip_id, reference, fps = self.references(number)
+        reference = np.asarray(reference, dtype=np.float64)  # (T, 36)
         outcome: dict[str, Any] = {"number": number, "clip": clip_id, "frames": int(reference.shape[0])}
         try:
             result = self.executor.run(
@@ -290,12 +298,12 @@ class _Worker:
 _WORKER: _Worker | None = None
 
 
-def _init_worker(dataset_root: str, config: dict[str, Any]) -> None:
+def _init_worker(references: ReferenceSource, config: dict[str, Any]) -> None:
     global _WORKER
     import torch
 
     torch.set_num_threads(1)  # the screen's quaternion ops are tiny; one thread per process avoids oversubscription
-    _WORKER = _Worker(dataset_root, config)
+    _WORKER = _Worker(references, config)
 
 
 def _run_in_worker(number: int) -> dict[str, Any]:
@@ -306,7 +314,8 @@ def _run_in_worker(number: int) -> dict[str, Any]:
 # --------------------------------------------------------------------------- verdicts
 
 
-def _verdict(outcome: dict[str, Any], source: str, config: FilterConfig) -> ClipVerdict:
+def clip_verdict(outcome: dict[str, Any], source: str, config: FilterConfig) -> ClipVerdict:
+    """The verdict on one executed clip (an outcome of :func:`execute_references`); ``source`` is its input file."""
     clip = outcome["clip"]
     if "error" in outcome:
         return ClipVerdict(clip, source, False, "sim_error", outcome["error"], None, None, None)
@@ -348,146 +357,80 @@ def _verdict(outcome: dict[str, Any], source: str, config: FilterConfig) -> Clip
     return ClipVerdict(clip, source, kind is None, kind, message, frame, execution, report)
 
 
-def _rejection(verdict: ClipVerdict, path: str) -> Rejection:
-    from omg_core.data.records import Rejection
-
-    assert verdict.kind is not None and verdict.message is not None
-    return Rejection(verdict.clip, verdict.source, path, verdict.kind, verdict.message, verdict.frame)
+# --------------------------------------------------------------------------- executing references
 
 
-# --------------------------------------------------------------------------- the filter
-
-
-def filter_dataset(
-    dataset: str | os.PathLike[str],
-    out: str | os.PathLike[str],
-    config: FilterConfig | None = None,
-    *,
-    overwrite: bool = False,
-    progress: Callable[[int, int, str], None] | None = None,
-) -> FilterResult:
-    """Execute every clip of ``dataset`` and write those kept as a new dataset at ``out``.
-
-    progress(done, total, clip_id) is called in this process after each clip.
-    When no clip is kept, nothing is written and ``result.out`` is None (the
-    verdicts still say why each clip was rejected).
-    """
-    from omg_core.data.store import DatasetStore, partial_dir, subset_dataset
-    from omg_core.motion.g1 import G1
-    from omg_core.sim.trackers import available_trackers
-
-    config = config or FilterConfig()
-    dataset, out = Path(dataset), Path(out)
-    if out.resolve() == dataset.resolve():
-        raise FilterError(f"{out}: the output must differ from the input dataset")
-    from omg_core.data.errors import DatasetOverwriteError
-    from omg_core.data.store import is_dataset_dir
-    from omg_core.fileio import check_replaceable
-
-    # before any clip runs: --overwrite replaces only a dataset omg built, never the input
-    check_replaceable(
-        out, overwrite=overwrite, is_ours=is_dataset_dir, inputs=[dataset], what="dataset", error=DatasetOverwriteError
-    )
-    store = DatasetStore.open(dataset)
-    robot = str(G1.load(config.robot).mjcf_path)  # fail here, not in every worker, on a bad --robot
+def check_filter_setup(config: FilterConfig) -> str:
+    """Fail before any clip runs on a bad ``--robot`` or tracker; returns the robot's MJCF path."""
+    robot = str(G1.load(config.robot).mjcf_path)  # here, not in every worker
     if config.tracker not in available_trackers():
         raise ConfigError(f"unknown tracker {config.tracker!r}; available: {', '.join(available_trackers())}")
-    numbers = list(range(len(store.clip_ids)))
-    if config.max_clips is not None:
-        numbers = numbers[: config.max_clips]
-    workers = max(1, min(config.workers or os.cpu_count() or 1, len(numbers)))
+    return robot
 
+
+def execute_references(
+    references: ReferenceSource,
+    numbers: Sequence[int],
+    config: FilterConfig,
+    *,
+    frames: Sequence[int] | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> tuple[dict[int, dict[str, Any]], float, int]:
+    """Execute the references ``numbers``: ``(outcome by number, wall time s, workers used)``.
+
+    frames: each reference's length by number (longest run first in the pool, so one long
+    clip does not finish alone at the end). progress(done, total, clip_id) is called in
+    this process after each clip.
+    """
+    numbers = list(numbers)
+    workers = max(1, min(config.workers or os.cpu_count() or 1, len(numbers)))
     outcomes: dict[int, dict[str, Any]] = {}
     start = time.perf_counter()
     config_dict = config.model_dump(mode="json")
     if workers == 1:
-        worker = _Worker(str(store.root), config_dict)
+        worker = _Worker(references, config_dict)
         for done, number in enumerate(numbers, start=1):
             outcomes[number] = worker.run(number)
             if progress is not None:
-                progress(done, len(numbers), store.clip_ids[number])
+                progress(done, len(numbers), outcomes[number]["clip"])
     else:
         with concurrent.futures.ProcessPoolExecutor(
-            workers, mp_context=_SPAWN, initializer=_init_worker, initargs=(str(store.root), config_dict)
+            workers, mp_context=_SPAWN, initializer=_init_worker, initargs=(references, config_dict)
         ) as pool:
-            # Longest clips first, so one long clip does not finish alone at the end.
-            order = sorted(numbers, key=lambda n: -int(store.clip_frames[n]))
+            order = sorted(numbers, key=lambda n: -int(frames[n])) if frames is not None else numbers
             futures = {pool.submit(_run_in_worker, n): n for n in order}
             try:
                 for done, future in enumerate(concurrent.futures.as_completed(futures), start=1):
                     number = futures[future]
                     outcomes[number] = future.result()
                     if progress is not None:
-                        progress(done, len(numbers), store.clip_ids[number])
+                        progress(done, len(numbers), outcomes[number]["clip"])
             except BaseException:
                 pool.shutdown(wait=True, cancel_futures=True)  # do not run the queue out after an error or Ctrl-C
                 raise
-    wall = time.perf_counter() - start
-
-    verdicts: list[ClipVerdict] = []
-    for number, clip_id in enumerate(store.clip_ids):
-        source = str(store.clips[number]["source"])
-        if number in outcomes:
-            verdicts.append(_verdict(outcomes[number], source, config))
-        else:
-            message = f"not executed: beyond max_clips={config.max_clips}"
-            verdicts.append(ClipVerdict(clip_id, source, False, "not_simulated", message, None, None, None))
-    result = FilterResult(store.root, None, config, robot, verdicts, wall, workers)
-    if result.kept == 0:
-        return result
-
-    rejected = [_rejection(v, _clip_path(store, number)) for number, v in enumerate(verdicts) if not v.kept]
-    details = {
-        "tracker": config.tracker,
-        "robot": robot,
-        "root_assist": config.root_assist,
-        "root_assist_note": None if config.root_assist is None else "an aid, not physics (docs/physics.md)",
-        "reject_joint_limits": config.reject_joint_limits,
-        "feasibility_threshold_pct": config.feasibility_threshold_pct,
-        "max_clips": config.max_clips,
-        "stop_on_reject": config.stop_on_reject,
-        "reasons": result.reason_counts(),
-        "executed": EXECUTED_DIR,
-    }
-    staging = out.with_name(f".{out.name}.{EXECUTED_DIR}-{uuid.uuid4().hex[:8]}")
-    try:
-        _write_executed(staging, store, numbers, outcomes, verdicts, config, robot)
-        subset_dataset(
-            store, out, result.kept_clips, rejected=rejected, step="sim_filter", details=details, overwrite=overwrite
-        )
-        os.replace(staging, out / EXECUTED_DIR)
-    except BaseException:
-        # A failed write leaves no half dataset behind (a filter run has nothing worth resuming).
-        shutil.rmtree(partial_dir(out), ignore_errors=True)
-        raise
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-    result.out = out
-    return result
+    return outcomes, time.perf_counter() - start, workers
 
 
-def _clip_path(store: DatasetStore, number: int) -> str:
-    files = store.clips[number].get("files") or []
-    return str(files[0]) if files else str(store.root)
+# --------------------------------------------------------------------------- writing executed/
 
 
-def _write_executed(
+def write_executed(
     folder: Path,
-    store: DatasetStore,
-    numbers: list[int],
+    numbers: Sequence[int],
     outcomes: dict[int, dict[str, Any]],
-    verdicts: list[ClipVerdict],
+    verdicts: Sequence[ClipVerdict],
     config: FilterConfig,
     robot: str,
+    fps: float,
 ) -> None:
-    """``executed/`` for every executed clip (kept or not), in dataset order; see the module docstring."""
-    from omg_core.data.store import file_record, write_json_atomic
+    """``executed/`` for every executed clip (kept or not), in dataset order; see the module docstring.
 
+    verdicts: by clip number; fps: the dataset's frame rate.
+    """
     folder.mkdir(parents=True)
     executed = [n for n in numbers if "qpos" in outcomes[n]]
     weight_n = float(outcomes[executed[0]]["weight_n"])
     total = int(sum(outcomes[n]["qpos"].shape[0] for n in executed))
-    from omg_core.fileio import preallocate
 
     def mapped(name: str, channels: int) -> np.ndarray:
         array = np.lib.format.open_memmap(folder / name, mode="w+", dtype=np.float32, shape=(total, channels))
@@ -529,7 +472,7 @@ def _write_executed(
     index = {
         "format": EXECUTED_FORMAT,
         "format_version": EXECUTED_VERSION,
-        "fps": store.fps,
+        "fps": fps,
         "tracker": config.tracker,
         "robot": robot,
         "root_assist": config.root_assist,

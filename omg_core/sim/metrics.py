@@ -1,8 +1,9 @@
 """Tracking and physical-plausibility metrics for ``omg track`` (paper, app/exp_details, "Shared Evaluation Metrics").
 
-The definitions live in one place, :mod:`omg_core.eval.metrics` (``omg eval``
-uses the same functions); this module re-exports the ones the simulator's
-reports use, so ``omg track`` and ``omg eval`` can never disagree:
+The definitions live in one place, :mod:`omg_core.motion.metrics` (``omg eval``
+and the sampler quality check use the same functions); this module re-exports
+the ones the simulator's reports use, so ``omg track`` and ``omg eval`` can never
+disagree:
 
 - ``g_mpjpe`` / ``mpjpe``: global / root-relative body position error (mm);
 - ``e_vel`` / ``e_acc``: error of first / second finite differences (mm/frame, mm/frame²);
@@ -16,7 +17,7 @@ metres; frames with non-finite positions are left out of every mean.
 
 from __future__ import annotations
 
-from omg_core.eval.metrics import (
+from omg_core.motion.metrics import (
     contact_sliding,
     e_acc,
     e_vel,

@@ -34,7 +34,7 @@ import numpy as np
 
 from omg_core.errors import ConfigError
 from omg_core.motion.g1 import JOINT_NAMES
-from omg_core.sim.trackers import Action
+from omg_core.sim.action import Action
 
 if TYPE_CHECKING:
     from omg_core.sim.reference import Reference

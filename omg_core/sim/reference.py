@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from omg_core.errors import MotionFormatError
+from omg_core.motion.qpos import unit_root_qpos
 from omg_core.motion.rotations import (
     quat_conjugate,
     quat_mul,
@@ -112,17 +113,9 @@ class Reference:
         qpos = _as_qpos(qpos, "reference qpos")
         if qpos.shape[0] < 2:
             raise MotionFormatError(f"reference qpos: need at least 2 frames, got {qpos.shape[0]}")
-        if not np.isfinite(qpos).all():
-            frame, column = np.argwhere(~np.isfinite(qpos))[0]
-            raise MotionFormatError(f"reference qpos: non-finite value at frame {frame}, column {column}")
         if fps <= 0:
             raise MotionFormatError(f"reference fps must be > 0, got {fps}")
-        quat_norm = np.linalg.norm(qpos[:, 3:7], axis=1)
-        if (quat_norm < 1e-6).any():
-            frame = int(np.flatnonzero(quat_norm < 1e-6)[0])
-            raise MotionFormatError(f"reference qpos: zero root quaternion (columns 3:7) at frame {frame}")
-        qpos = qpos.copy()
-        qpos[:, 3:7] /= quat_norm[:, None]
+        qpos = unit_root_qpos(qpos, "reference qpos")
         self.qpos = qpos
         self.fps = float(fps)
         self.qvel = finite_difference_qvel(qpos, fps)

@@ -12,12 +12,12 @@ paired with G1 motion here), :func:`g1_proxy_pico_keypoints` places
 
 These are proxies for a human's devices (the G1's proportions, its frames),
 and named so everywhere. The one definition lives in
-``omg_core.eval.proxy_devices`` (``omg eval``'s pico task uses the same devices).
+``omg_core.motion.proxy_devices`` (``omg eval``'s pico task uses the same devices).
 """
 
 from __future__ import annotations
 
-from omg_core.eval.proxy_devices import G1_PROXY_DEVICE_FRAMES
-from omg_core.eval.proxy_devices import g1_proxy_device_poses as g1_proxy_pico_keypoints
+from omg_core.motion.proxy_devices import G1_PROXY_DEVICE_FRAMES
+from omg_core.motion.proxy_devices import g1_proxy_device_poses as g1_proxy_pico_keypoints
 
 __all__ = ["G1_PROXY_DEVICE_FRAMES", "g1_proxy_pico_keypoints"]

@@ -17,8 +17,7 @@ import numpy as np
 from omg_core.errors import OMGError
 from omg_modalities.vision.scene import VisionScene, validate_qpos
 
-__all__ = ["EgocentricRenderer", "VisionRenderError", "available_backend", "render_egocentric"]
-
+__all__ = ["EgocentricRenderer", "VisionRenderError", "available_backend", "render_egocentric", "scene_renderer"]
 
 
 class VisionRenderError(OMGError):
@@ -144,4 +143,11 @@ def render_egocentric(qpos: Any, scene: VisionScene) -> np.ndarray:
     Uses the scene's renderer (its OpenGL context opens on the first call; free it with
     ``scene.close()``). Raises VisionRenderError when no headless OpenGL backend works.
     """
-    return scene.renderer().render(qpos)
+    return scene_renderer(scene).render(qpos)
+
+
+def scene_renderer(scene: VisionScene) -> EgocentricRenderer:
+    """``scene``'s egocentric renderer (created, with its OpenGL context, on first call; ``scene.close()`` frees it)."""
+    if scene._renderer is None:
+        scene._renderer = EgocentricRenderer(scene)
+    return scene._renderer

@@ -23,11 +23,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from omg_core.errors import ConfigError, MotionFormatError
+from omg_core.motion.qpos import QPOS_DIM, unit_root_qpos
 
 if TYPE_CHECKING:
     import mujoco
-
-    from omg_modalities.vision.camera import EgocentricRenderer
 
 __all__ = [
     "CAMERA_NAME",
@@ -40,7 +39,6 @@ __all__ = [
     "sample_targets",
 ]
 
-QPOS_DIM = 36
 CAMERA_NAME = "omg_egocentric"
 TARGET_GEOM_PREFIX = "omg_target_"
 FLOOR_GEOM_NAME = "omg_vision_floor"
@@ -178,7 +176,9 @@ class VisionScene:
     joint_qpos_adr: np.ndarray
     mjcf_path: Path
     seed: int | None
-    _renderer: EgocentricRenderer | None = field(default=None, init=False, repr=False)
+    # The scene's EgocentricRenderer, opened by omg_modalities.vision.camera on the first render (the camera
+    # module builds on this one, never the other way round); close() frees it.
+    _renderer: Any = field(default=None, init=False, repr=False)
 
     @property
     def image_size(self) -> int:
@@ -195,14 +195,6 @@ class VisionScene:
         """Put a (36,) qpos36 pose (root xyz, root quat wxyz, 29 joints in G1 order) into ``data``."""
         data.qpos[self.root_qpos_adr : self.root_qpos_adr + 7] = qpos36[:7]
         data.qpos[self.joint_qpos_adr] = qpos36[7:]
-
-    def renderer(self) -> EgocentricRenderer:
-        """This scene's egocentric renderer (created, with its OpenGL context, on first call)."""
-        if self._renderer is None:
-            from omg_modalities.vision.camera import EgocentricRenderer
-
-            self._renderer = EgocentricRenderer(self)
-        return self._renderer
 
     def close(self) -> None:
         """Free the renderer's OpenGL resources (the scene stays usable; a later render opens a new context)."""
@@ -396,15 +388,5 @@ def validate_qpos(qpos: Any, *, what: str = "qpos") -> np.ndarray:
     array = np.asarray(qpos, dtype=np.float64)
     if array.ndim not in (1, 2) or array.shape[-1] != QPOS_DIM:
         raise MotionFormatError(f"{what}: expected qpos36 of shape ({QPOS_DIM},) or (T, {QPOS_DIM}), got {array.shape}")
-    frames = array.reshape(-1, QPOS_DIM)  # (36,) or (T,36) -> (T,36)
-    finite = np.isfinite(frames)
-    if not finite.all():
-        frame, column = np.argwhere(~finite)[0]
-        raise MotionFormatError(f"{what}: non-finite value at frame {frame}, column {column}")
-    norms = np.linalg.norm(frames[:, 3:7], axis=1)
-    if (norms < 1e-6).any():
-        frame = int(np.flatnonzero(norms < 1e-6)[0])
-        raise MotionFormatError(f"{what}: root quaternion (columns 3:7, wxyz) is zero at frame {frame}")
-    frames = frames.copy()
-    frames[:, 3:7] /= norms[:, None]
+    frames = unit_root_qpos(array.reshape(-1, QPOS_DIM), what)  # (36,) or (T,36) -> (T,36)
     return frames.reshape(array.shape)

@@ -41,7 +41,7 @@ import mujoco
 import numpy as np
 
 from omg_core.errors import ConfigError
-from omg_core.sim.trackers import Action
+from omg_core.sim.action import Action
 from omg_core.sim.wbc.config import WBCConfig
 from omg_core.sim.wbc.plan import ReferencePlan, build_plan
 from omg_core.sim.wbc.problem import WholeBodyQP, rotation_error

@@ -1,9 +1,10 @@
 """Where a Pico headset and two controllers would sit if the G1 wore them: the one definition in ``omg_core``.
 
-The pico task of ``omg eval`` builds its inputs and its keypoint error from
-these G1-proxy devices, and the ``pico`` modality plugin builds its paired
-training data from them (``omg_modalities.pico.proxy`` imports
-:data:`G1_PROXY_DEVICE_FRAMES` from here; ``omg_core`` never imports a plugin).
+G1 geometry, so it lives with the motion space: the pico task of ``omg eval``
+builds its inputs and its keypoint error from these G1-proxy devices, and the
+``pico`` modality plugin builds its paired training data from them
+(``omg_modalities.pico.proxy`` imports :data:`G1_PROXY_DEVICE_FRAMES` from here;
+``omg_core`` never imports a plugin, and a plugin imports no eval internals).
 
 - the **headset** at the centre of the G1's head shell, a fixed point above
   ``torso_link`` (the head is welded to it): ``torso_link`` + (0.008, 0, 0.375) m,
