@@ -14,7 +14,14 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ALLOW_DOWNLOAD_ENV", "downloads_allowed", "hub_kwargs", "offline_hint", "refuse_pickled_weights"]
+__all__ = [
+    "ALLOW_DOWNLOAD_ENV",
+    "downloads_allowed",
+    "hub_kwargs",
+    "load_frozen_text_model",
+    "offline_hint",
+    "refuse_pickled_weights",
+]
 
 ALLOW_DOWNLOAD_ENV = "OMG_ALLOW_DOWNLOAD"
 _TRUE = {"1", "true", "yes", "on"}
@@ -75,3 +82,29 @@ def refuse_pickled_weights(directory: str | os.PathLike, what: str) -> None:
             "unpickling can run code. Convert them once where you trust the file: "
             "AutoModel.from_pretrained(dir).save_pretrained(dir, safe_serialization=True)"
         )
+
+
+def load_frozen_text_model(source: str, device: Any = "cpu") -> Any:
+    """The Hugging Face text encoder at ``source`` (a directory or hub id), frozen, float32, in eval mode.
+
+    The one loader of frozen text encoders (the text modality's and the text-motion
+    evaluator's): T5-style checkpoints load as encoder-only classes (no decoder
+    weights in memory), other encoder-decoders keep their encoder, BERT-style
+    models load as they are. Safetensors weights only, offline unless downloads are
+    allowed. The caller checks ``source`` for pickled weights first
+    (:func:`refuse_pickled_weights`) and turns the loader's exceptions (transformers
+    raises OSError, ValueError and hub errors) into its own message.
+    """
+    import torch
+    from transformers import AutoConfig, AutoModel, AutoModelForTextEncoding
+    from transformers.models.auto.modeling_auto import MODEL_FOR_TEXT_ENCODING_MAPPING_NAMES
+
+    hf_config = AutoConfig.from_pretrained(source, **hub_kwargs())
+    if hf_config.model_type in MODEL_FOR_TEXT_ENCODING_MAPPING_NAMES:
+        model = AutoModelForTextEncoding.from_pretrained(source, config=hf_config, **hub_kwargs(weights=True))
+    else:
+        model = AutoModel.from_pretrained(source, config=hf_config, **hub_kwargs(weights=True))
+        if getattr(model.config, "is_encoder_decoder", False):
+            model = model.get_encoder()
+    model.requires_grad_(False)
+    return model.to(device=torch.device(device), dtype=torch.float32).eval()

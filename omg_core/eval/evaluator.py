@@ -56,6 +56,8 @@ from torch import Tensor, nn
 
 from omg_core._version import __version__
 from omg_core.errors import CheckpointError, ConfigError, MotionFormatError
+from omg_core.fileio import save_safetensors, staged_directory, write_json_atomic
+from omg_core.hub import hub_kwargs, load_frozen_text_model, offline_hint, refuse_pickled_weights
 from omg_core.model.layers import RotaryEmbedding, apply_rotary
 
 __all__ = [
@@ -304,41 +306,20 @@ def load_text_backbone(
 
     A hub id is looked up in the local cache only unless downloads are allowed (:mod:`omg_core.hub`).
     """
-    from omg_core.hub import hub_kwargs, offline_hint, refuse_pickled_weights
-
     path = Path(os.path.expanduser(encoder))
     source = str(path.resolve()) if path.is_dir() else encoder
     if path.exists() and not path.is_dir():
         raise ConfigError(f"evaluator text encoder {encoder!r}: {path} is a file, expected a model directory")
     refuse_pickled_weights(path, "evaluator text encoder")
-    kwargs: dict[str, Any] = hub_kwargs()
-    from transformers import (
-        AutoConfig,
-        AutoModel,
-        AutoModelForTextEncoding,
-        AutoTokenizer,
-    )
-    from transformers.models.auto.modeling_auto import (
-        MODEL_FOR_TEXT_ENCODING_MAPPING_NAMES,
-    )
+    from transformers import AutoTokenizer
 
     try:
-        hf_config = AutoConfig.from_pretrained(source, **kwargs)
-        if hf_config.model_type in MODEL_FOR_TEXT_ENCODING_MAPPING_NAMES:
-            model = AutoModelForTextEncoding.from_pretrained(  # T5: encoder only
-                source, config=hf_config, **hub_kwargs(weights=True)
-            )
-        else:
-            model = AutoModel.from_pretrained(source, config=hf_config, **hub_kwargs(weights=True))
-            if getattr(model.config, "is_encoder_decoder", False):
-                model = model.get_encoder()
-        tokenizer = AutoTokenizer.from_pretrained(source, **kwargs)
+        model = load_frozen_text_model(source, device)
+        tokenizer = AutoTokenizer.from_pretrained(source, **hub_kwargs())
     except Exception as exc:  # OSError (missing files), ValueError (unknown type), hub / network errors
         where = f"from the directory {source} (safetensors weights only)" if path.is_dir() else offline_hint()
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ConfigError(f"evaluator text encoder {encoder!r}: cannot load it {where} ({reason})") from exc
-    model.requires_grad_(False)
-    model = model.to(device=torch.device(device), dtype=torch.float32).eval()
     return FrozenTextBackbone(source, model, tokenizer, max_length, torch.device(device))
 
 
@@ -525,10 +506,8 @@ class TextMotionEvaluator(nn.Module):
             "text_width": self._text.width,
             "metadata": metadata or {},
         }
-        from omg_core.fileio import save_safetensors, staged_directory, write_text_atomic
-
         with staged_directory(target, is_ours=lambda path: (path / EVALUATOR_CONFIG_NAME).is_file()) as staging:
-            write_text_atomic(staging / EVALUATOR_CONFIG_NAME, json.dumps(payload, indent=2, allow_nan=False) + "\n")
+            write_json_atomic(staging / EVALUATOR_CONFIG_NAME, payload, indent=2)
             state = {key: value.detach().cpu().contiguous().clone() for key, value in self.state_dict().items()}
             save_safetensors(state, staging / EVALUATOR_WEIGHTS_NAME, {"omg_version": __version__})
         return target

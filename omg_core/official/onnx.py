@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from torch import Tensor, nn
 from omg_core.conditioning import Condition, ContextTokens, FrameModulation
 from omg_core.diffusion.scheduler import official_respaced_alphas_cumprod, official_timesteps
 from omg_core.errors import ConfigError
+from omg_core.fileio import atomic_path, write_json_atomic
 from omg_core.logs import quiet_logger
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.features import FEATURE_DIM
@@ -161,25 +161,20 @@ def export_official_onnx(
     graph = OfficialStepGraph(model, normalizer).eval()
     example = _example_inputs(graph, model, batch_size)
     names = graph.input_names
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, staging = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
     try:
-        with torch.no_grad(), warnings.catch_warnings(), quiet_logger("torch.onnx"):
-            warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
-            program = torch.onnx.export(
-                graph, tuple(example), None, input_names=names, output_names=["pred"], opset_version=opset,
-                dynamo=True, external_data=False, verify=False, verbose=False,
-            )
-        metadata = official_export_metadata(model, opset=opset, batch_size=batch_size, source=source)
-        program.model.metadata_props[EXPORT_METADATA_KEY] = json.dumps(metadata, sort_keys=True)
-        program.save(staging, external_data=False)
-        os.replace(staging, path)
+        with atomic_path(path) as staging:
+            with torch.no_grad(), warnings.catch_warnings(), quiet_logger("torch.onnx"):
+                warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
+                program = torch.onnx.export(
+                    graph, tuple(example), None, input_names=names, output_names=["pred"], opset_version=opset,
+                    dynamo=True, external_data=False, verify=False, verbose=False,
+                )
+            metadata = official_export_metadata(model, opset=opset, batch_size=batch_size, source=source)
+            program.model.metadata_props[EXPORT_METADATA_KEY] = json.dumps(metadata, sort_keys=True)
+            program.save(str(staging), external_data=False)
     finally:
-        Path(staging).unlink(missing_ok=True)
         model.train(was_training)
-    sidecar = path.with_suffix(path.suffix + ".meta.json")
-    sidecar.write_text(json.dumps(metadata, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    sidecar = write_json_atomic(path.with_suffix(path.suffix + ".meta.json"), metadata, indent=2, sort_keys=True)
     proto = onnx.load(path)
     blocked = sorted({node.op_type for node in proto.graph.node} & _TENSORRT_BLOCKED)
     report: dict[str, Any] = {

@@ -23,7 +23,6 @@ tagged JSON (tuples stay tuples).
 
 from __future__ import annotations
 
-import json
 import os
 import random
 import re
@@ -42,7 +41,7 @@ from torch import Tensor
 
 from omg_core._version import __version__
 from omg_core.errors import CheckpointError
-from omg_core.fileio import atomic_write, save_safetensors, staged_directory
+from omg_core.fileio import save_safetensors, staged_directory, write_json_atomic
 from omg_core.integrity import verify_checksums, write_checksums
 
 __all__ = [
@@ -231,11 +230,6 @@ def remove_stale_partials(run_dir: str | os.PathLike) -> list[Path]:
     return stale
 
 
-def _write_json(path: Path, data: Any) -> None:
-    with atomic_write(path) as handle:
-        handle.write((json.dumps(data, indent=1, allow_nan=False) + "\n").encode("utf-8"))
-
-
 @dataclass
 class TrainingCheckpoint:
     """A loaded checkpoint: its directory, ``state.json`` and tensors."""
@@ -295,7 +289,7 @@ def save_training_checkpoint(
             "optimizer": optimizer_meta,
             "has_ema": ema_tensors is not None,
         }
-        _write_json(staging / STATE_NAME, document)
+        write_json_atomic(staging / STATE_NAME, document)
         write_checksums(staging)
     return target
 

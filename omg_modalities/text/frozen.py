@@ -24,7 +24,9 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
-from omg_core.errors import ConfigError
+from omg_core.errors import ConfigError, UntrustedFileError
+from omg_core.hub import hub_kwargs, load_frozen_text_model, offline_hint, refuse_pickled_weights
+from omg_core.limits import path_confined
 from omg_core.plugins import ConditionError
 
 if TYPE_CHECKING:
@@ -77,9 +79,6 @@ def _package_directory(encoder: str) -> Path:
     """
     import importlib.util
 
-    from omg_core.errors import UntrustedFileError
-    from omg_core.limits import path_confined
-
     module, _, subdir = encoder[len(PACKAGE_SCHEME) :].partition("/")
     try:
         spec = importlib.util.find_spec(module) if module.isidentifier() else None
@@ -124,13 +123,6 @@ def resolve_encoder_source(encoder: str) -> str:
     return encoder
 
 
-def _hub_kwargs(*, weights: bool = False) -> dict[str, Any]:
-    """Local files only unless downloads are allowed; ``use_safetensors`` for weights (read at call time)."""
-    from omg_core.hub import hub_kwargs
-
-    return hub_kwargs(weights=weights)
-
-
 def _load_failure(encoder: str, source: str, what: str, exc: Exception) -> TextEncoderError:
     if os.path.isdir(source):
         present = sorted(entry.name for entry in Path(source).iterdir())
@@ -140,8 +132,6 @@ def _load_failure(encoder: str, source: str, what: str, exc: Exception) -> TextE
             "tokenizer files as written by save_pretrained)"
         )
     else:
-        from omg_core.hub import offline_hint
-
         where = " " + offline_hint()
     reason = str(exc).strip().splitlines()[0] if str(exc).strip() else "no details"
     return TextEncoderError(f"text encoder {encoder!r}: cannot load its {what}{where} [{type(exc).__name__}: {reason}]")
@@ -163,7 +153,7 @@ def read_encoder_width(encoder: str) -> int:
     from transformers import AutoConfig
 
     try:
-        hf_config = AutoConfig.from_pretrained(source, **_hub_kwargs())
+        hf_config = AutoConfig.from_pretrained(source, **hub_kwargs())
     except Exception as exc:  # OSError (missing), ValueError (unknown model type, bad JSON), hub errors
         raise _load_failure(encoder, source, "config", exc) from exc
     return _hidden_size(hf_config, encoder)
@@ -346,7 +336,7 @@ def load_tokenizer(encoder: str) -> PreTrainedTokenizerBase:
             from transformers import AutoTokenizer
 
             try:
-                tokenizer = AutoTokenizer.from_pretrained(source, **_hub_kwargs())
+                tokenizer = AutoTokenizer.from_pretrained(source, **hub_kwargs())
             except Exception as exc:  # OSError (missing files), ValueError / ImportError (unknown or unusable class)
                 raise _load_failure(encoder, source, "tokenizer", exc) from exc
             _TOKENIZERS[source] = tokenizer
@@ -354,27 +344,13 @@ def load_tokenizer(encoder: str) -> PreTrainedTokenizerBase:
 
 
 def _load_model(encoder: str, source: str, device: torch.device) -> nn.Module:
-    from omg_core.hub import refuse_pickled_weights
-
     refuse_pickled_weights(source, f"text encoder {encoder!r}:")  # never unpickle: safetensors only
-    from transformers import AutoConfig, AutoModel, AutoModelForTextEncoding
-    from transformers.models.auto.modeling_auto import MODEL_FOR_TEXT_ENCODING_MAPPING_NAMES
-
     try:
-        hf_config = AutoConfig.from_pretrained(source, **_hub_kwargs())
-        if hf_config.model_type in MODEL_FOR_TEXT_ENCODING_MAPPING_NAMES:
-            # T5 / mT5 / UMT5 load as encoder-only classes (no decoder weights in memory); BERT-style as AutoModel.
-            model = AutoModelForTextEncoding.from_pretrained(source, config=hf_config, **_hub_kwargs(weights=True))
-        else:
-            model = AutoModel.from_pretrained(source, config=hf_config, **_hub_kwargs(weights=True))
-            if getattr(model.config, "is_encoder_decoder", False):
-                model = model.get_encoder()
+        return load_frozen_text_model(source, device)
     except TextEncoderError:
         raise
     except Exception as exc:  # OSError (missing weights), ValueError (unknown model type), hub errors
         raise _load_failure(encoder, source, "weights", exc) from exc
-    model.requires_grad_(False)
-    return model.to(device=device, dtype=torch.float32).eval()
 
 
 def load_frozen_encoder(encoder: str, device: torch.device | str = "cpu") -> FrozenTextEncoder:
