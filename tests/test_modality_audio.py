@@ -7,7 +7,6 @@ reference implementation of the documented definition for real music.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 
@@ -16,9 +15,7 @@ import pytest
 import soundfile as sf
 import torch
 from scipy.signal import get_window
-from typer.testing import CliRunner
 
-from omg_core.cli.main import app
 from omg_core.diffusion import (
     HISTORY_KEY,
     CosineSchedule,
@@ -36,7 +33,6 @@ from omg_core.plugins import (
     STRICT_ENV,
     ConditionError,
     get_modality,
-    plugin_report,
     reset_plugins,
 )
 from omg_core.testing import check_modality
@@ -137,8 +133,7 @@ def reference_features(signal: np.ndarray, sample_rate: int, fps: float = FPS) -
 # ----------------------------------------------------------------- contract and registration
 
 
-def test_contract(spec):
-    check_modality(spec)
+def test_contract_with_a_small_config(spec):  # the default config: tests/test_modality_contracts.py
     check_modality(spec, config=AudioConfig(encoder_dim=24, sample_rate=16000), hidden_dim=48, num_layers=3)
 
 
@@ -152,21 +147,6 @@ def test_config_defaults_are_the_papers():
         AudioConfig(dropout=1.5)
     with pytest.raises(ValueError, match="extra"):
         AudioConfig(window_ms=50)
-
-
-def test_registered_through_the_omg_entry_point(audio_registry):
-    spec = get_modality("audio")
-    assert isinstance(spec, AudioSpec) and spec.interface == "frame"
-    (info,) = [info for info in plugin_report() if info.name == "audio"]
-    assert (info.package, info.status, info.entry_point) == ("omg", "ok", "omg_modalities.audio")
-
-    result = CliRunner().invoke(app, ["plugins", "list", "--json"])
-    assert result.exit_code == 0, result.output
-    (entry,) = [entry for entry in json.loads(result.output) if entry["name"] == "audio"]
-    assert entry["package"] == "omg" and entry["status"] == "ok"
-    (modality,) = entry["modalities"]
-    assert modality["name"] == "audio" and modality["interface"] == "frame"
-    assert modality["input_dim"] == 35 and modality["dropout"] == 0.1 and modality["guidance_scale"] == 1.5
 
 
 # ------------------------------------------------------------------------ frame geometry

@@ -7,15 +7,12 @@ Mixamo climbing mocap (a real human, 53 joints, ~120 FPS) from ../shared.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
 
-from omg_core.cli.main import app
 from omg_core.diffusion import HISTORY_KEY, CosineSchedule, DDIMScheduler, Guidance, ddim_sample, x0_mse
 from omg_core.model import Condition
 from omg_core.model.denoiser import OMGDenoiser
@@ -31,7 +28,6 @@ from omg_core.plugins import (
     STRICT_ENV,
     ConditionError,
     get_modality,
-    plugin_report,
     reset_plugins,
 )
 from omg_core.testing import check_modality
@@ -104,8 +100,7 @@ def _yaw_move(qpos: torch.Tensor, yaw: float, shift: tuple[float, float, float])
 # ----------------------------------------------------------------- contract and registration
 
 
-def test_contract(spec):
-    check_modality(spec)
+def test_contract_with_a_small_config(spec):  # the default config: tests/test_modality_contracts.py
     check_modality(
         spec, config=HumanRefConfig(encoder_dim=24, encoder_layers=3, adapter="adaln"), hidden_dim=48, num_layers=3
     )
@@ -119,20 +114,6 @@ def test_config_defaults_are_the_papers():
         HumanRefConfig(dropout=-0.1)
     with pytest.raises(ValueError, match="extra"):
         HumanRefConfig(num_joints=24)
-
-
-def test_registered_through_the_omg_entry_point(human_ref_registry):
-    spec = get_modality("human_ref")
-    assert isinstance(spec, HumanRefSpec) and spec.interface == "frame"
-    (info,) = [info for info in plugin_report() if info.name == "human_ref"]
-    assert (info.package, info.status, info.entry_point) == ("omg", "ok", "omg_modalities.human_ref")
-    result = CliRunner().invoke(app, ["plugins", "list", "--json"])
-    assert result.exit_code == 0, result.output
-    (entry,) = [entry for entry in json.loads(result.output) if entry["name"] == "human_ref"]
-    assert entry["package"] == "omg" and entry["status"] == "ok"
-    (modality,) = entry["modalities"]
-    assert (modality["name"], modality["interface"], modality["input_dim"]) == ("human_ref", "frame", 66)
-    assert modality["dropout"] == 0.5 and modality["guidance_scale"] == 2.0
 
 
 # ----------------------------------------------------------------- the G1 proxy on real clips

@@ -7,15 +7,12 @@ recorded Pico data paired with G1 motion exists here).
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
 
-from omg_core.cli.main import app
 from omg_core.diffusion import HISTORY_KEY, CosineSchedule, DDIMScheduler, Guidance, ddim_sample, x0_mse
 from omg_core.model import Condition
 from omg_core.model.denoiser import OMGDenoiser
@@ -39,7 +36,6 @@ from omg_core.plugins import (
     STRICT_ENV,
     ConditionError,
     get_modality,
-    plugin_report,
     reset_plugins,
 )
 from omg_core.testing import check_modality
@@ -112,8 +108,7 @@ def _windows(qpos: torch.Tensor, g1: G1, every: int = 10):
 # ----------------------------------------------------------------- contract and registration
 
 
-def test_contract(spec):
-    check_modality(spec)
+def test_contract_with_a_small_config(spec):  # the default config: tests/test_modality_contracts.py
     check_modality(
         spec, config=PicoConfig(encoder_dim=16, encoder_layers=1, adapter="adaln"), hidden_dim=48, num_layers=3
     )
@@ -127,20 +122,6 @@ def test_config_defaults():
         PicoConfig(guidance_scale=-1.0)
     with pytest.raises(ValueError, match="extra"):
         PicoConfig(devices=4)
-
-
-def test_registered_through_the_omg_entry_point(pico_registry):
-    spec = get_modality("pico")
-    assert isinstance(spec, PicoSpec) and spec.interface == "frame"
-    (info,) = [info for info in plugin_report() if info.name == "pico"]
-    assert (info.package, info.status, info.entry_point) == ("omg", "ok", "omg_modalities.pico")
-    result = CliRunner().invoke(app, ["plugins", "list", "--json"])
-    assert result.exit_code == 0, result.output
-    (entry,) = [entry for entry in json.loads(result.output) if entry["name"] == "pico"]
-    assert entry["package"] == "omg" and entry["status"] == "ok"
-    (modality,) = entry["modalities"]
-    assert (modality["name"], modality["interface"], modality["input_dim"]) == ("pico", "frame", 18)
-    assert modality["dropout"] == 0.1 and modality["guidance_scale"] == 2.0
 
 
 # ----------------------------------------------------------------- the G1 proxy devices on real clips

@@ -22,7 +22,7 @@ from omg_core.diffusion import HISTORY_KEY, DDIMScheduler, Guidance, ddim_sample
 from omg_core.model import Condition, drop
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import load_pretrained, save_pretrained
-from omg_core.plugins import ConditionError, get_modality, plugin_report
+from omg_core.plugins import ConditionError
 from omg_core.testing import check_modality
 from text_fixtures import EOS_ID, TINY_WIDTH, build_tiny_t5, g1_moves_captions
 from omg_modalities.text import (
@@ -116,17 +116,6 @@ def test_from_encoder_reads_the_width(tiny_t5_dir):
     config = TextConfig.from_encoder(str(tiny_t5_dir), max_length=32)
     assert config.embed_dim == TINY_WIDTH and config.max_length == 32
     assert config.encoder == str(tiny_t5_dir)
-
-
-def test_contract(spec, config):
-    check_modality(spec, config=config)
-
-
-def test_registered_through_the_omg_entry_point():
-    found = get_modality("text")
-    assert isinstance(found, TextSpec) and found.interface == "context"
-    (info,) = [info for info in plugin_report() if "text" in info.modalities]
-    assert info.package == "omg" and info.status == "ok" and info.entry_point == "omg_modalities.text"
 
 
 def test_plugins_list_json_shows_text():

@@ -7,7 +7,6 @@ and real g1-moves poses from ../shared/data/g1-moves.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -20,16 +19,14 @@ import pytest
 import torch
 from PIL import Image
 from pydantic import ValidationError
-from typer.testing import CliRunner
 
-from omg_core.cli.main import app
 from omg_core.diffusion import HISTORY_KEY, DDIMScheduler, Guidance, ddim_sample, x0_mse
 from omg_core.errors import ConfigError, MotionFormatError
 from omg_core.model import Condition, ModelInputError, drop
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import load_pretrained, save_pretrained
 from omg_core.motion.rotations import quat_from_yaw, quat_mul, quat_yaw
-from omg_core.plugins import ConditionError, get_modality, modality_provider
+from omg_core.plugins import ConditionError
 from omg_core.testing import check_modality
 from omg_modalities.vision import (
     VisionConfig,
@@ -78,28 +75,9 @@ COLOR_INDEX = {"yellow": 0, "blue": 1, "red": 2}
 # --------------------------------------------------------------------------- contract and registration
 
 
-def test_contract_default_config():
-    check_modality(VisionSpec())
-
-
-def test_contract_small_config_without_transformer():
+def test_contract_small_config_without_transformer():  # the default config: tests/test_modality_contracts.py
     config = VisionConfig(patch_size=16, embed_dim=16, depth=0, num_heads=2, commands=("left", "right"))
     check_modality(VisionSpec(), config=config, hidden_dim=48, num_layers=3)
-
-
-def test_registered_through_the_omg_entry_point():
-    spec = get_modality("vision")
-    assert isinstance(spec, VisionSpec) and spec.interface == "context"
-    assert modality_provider("vision").package == "omg"
-    result = CliRunner().invoke(app, ["plugins", "list", "--json"])
-    assert result.exit_code == 0, result.output
-    entries = [entry for entry in json.loads(result.output) if "vision" in [m["name"] for m in entry["modalities"]]]
-    assert len(entries) == 1 and entries[0]["package"] == "omg" and entries[0]["status"] == "ok"
-    (listed,) = [m for m in entries[0]["modalities"] if m["name"] == "vision"]
-    assert listed["interface"] == "context"
-    assert listed["input_dim"] == 3 * 8 * 8
-    assert listed["dropout"] == 0.1 and listed["guidance_scale"] == 2.5
-    assert listed["config"]["gate_init"] == 0.05 and listed["config"]["commands"] == ["yellow", "blue", "red"]
 
 
 def test_plugin_import_does_not_load_mujoco():
