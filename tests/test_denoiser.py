@@ -15,8 +15,7 @@ from omg_core.model.pretrained import load_pretrained, save_pretrained
 from omg_core.motion.normalizer import Normalizer
 from omg_core.testing import registered_plugin
 from plugin_fixtures import constant_plugin_module
-from omg_core.plugins import resolve_modalities
-from omg_core.plugins import get_modality
+from omg_core.plugins import UnknownModalityError, get_modality, resolve_modalities
 
 H, L, F = 60, 10, 125
 
@@ -220,3 +219,43 @@ def test_load_errors_are_clear(plugin, tmp_path):
     (ckpt / "modalities" / "constant.safetensors").unlink()
     with pytest.raises(CheckpointError, match="constant.safetensors: missing"):
         load_pretrained(ckpt)
+
+
+# ----------------------------------------------------------------- specs are passed in, never looked up
+
+
+def test_the_denoiser_keeps_the_specs_it_was_given_not_the_registrys():
+    """Built from resolved specs, the model works on after the plugin is gone from the global registry."""
+    torch.manual_seed(0)
+    with registered_plugin(constant_plugin_module(), name="omg-constant-test"):
+        specs = resolve_modalities(["constant", {"kind": "tag", "dropout": 0.5}])
+        model = OMGDenoiser("tiny", specs).eval()
+        x_t, t, conditions = _inputs()
+        expected = model(x_t, t, conditions)
+    with pytest.raises(UnknownModalityError):
+        get_modality("constant")  # unregistered now
+    assert model.spec("constant") is specs[0][0] and model.modality_configs["tag"].dropout == 0.5
+    null = model.null_conditions(3)
+    assert set(null) == {"constant", "tag"} and not any(c.mask.any() for c in null.values())
+    assert torch.equal(model(x_t, t, conditions), expected)
+
+
+def test_names_and_config_dicts_must_be_resolved_first(plugin):
+    with pytest.raises(ConfigError, match="resolve_modalities"):
+        OMGDenoiser("tiny", ["constant"])
+    with pytest.raises(ConfigError, match=r"modality 'constant': expected a \w+, got \w+"):
+        OMGDenoiser("tiny", [(get_modality("constant"), get_modality("tag").default_config())])
+    (spec, config), = resolve_modalities([get_modality("constant")])
+    assert config == spec.default_config()
+
+
+def test_the_conditioning_vocabulary_has_one_home():
+    import omg_core.conditioning as ground
+    import omg_core.diffusion as diffusion
+    import omg_core.model as model
+    import omg_core.model.conditioning as deprecated_alias
+
+    for name in ("Condition", "ContextTokens", "FrameModulation", "ModelInputError", "drop"):
+        assert getattr(deprecated_alias, name) is getattr(ground, name) is getattr(model, name)
+    assert diffusion.HISTORY_KEY is ground.HISTORY_KEY == "history"
+

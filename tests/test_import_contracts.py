@@ -60,6 +60,7 @@ def test_the_contracts_the_design_promises_are_declared():
         "omg_core never imports the first-party plugins",
         "diffusion never imports the model",
         "the model never imports diffusion",
+        "the denoiser (an nn.Module) never asks the global plugin registry",
         "the plugin contract",
         "motion (the G1 motion space) imports no learning code",
         "sim imports neither eval nor data",
