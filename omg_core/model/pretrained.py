@@ -21,6 +21,7 @@ are allowed (:mod:`omg_core.hub`).
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -32,9 +33,12 @@ from safetensors.torch import load_file
 from torch import nn
 
 from omg_core._version import __version__
-from omg_core.errors import CheckpointError, CheckpointOverwriteError, OMGError
+from omg_core.devices import parse_device
+from omg_core.errors import CheckpointError, CheckpointOverwriteError, ConfigError, OMGError
 from omg_core.fileio import save_safetensors, staged_directory, write_text_atomic
-from omg_core.integrity import write_checksums
+from omg_core.hub import hub_kwargs, offline_hint
+from omg_core.integrity import verify_checksums, write_checksums
+from omg_core.limits import read_json
 from omg_core.model.config import PRESETS, MotionDiTConfig
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.motion.features import FEATURE_CODEC
@@ -188,10 +192,8 @@ def resolve_checkpoint_dir(path_or_id: str | os.PathLike) -> Path:
     looks_like_repo_id = text.count("/") == 1 and not text.startswith((".", "/", "~"))
     if not looks_like_repo_id:
         raise CheckpointError(f"{text}: no such checkpoint directory")
-    from omg_core.hub import hub_kwargs, offline_hint
-
     try:
-        from huggingface_hub import snapshot_download
+        from huggingface_hub import snapshot_download  # heavy: only for a hub id
 
         return Path(snapshot_download(repo_id=text, **hub_kwargs()))
     except Exception as exc:  # network, auth, unknown repo, offline cache miss
@@ -204,9 +206,6 @@ def resolve_checkpoint_dir(path_or_id: str | os.PathLike) -> Path:
 
 def read_checkpoint_config(directory: Path) -> CheckpointConfig:
     """``directory/config.json``, validated strictly (bounded read; any damage is a :class:`CheckpointError`)."""
-    from omg_core.errors import ConfigError
-    from omg_core.limits import read_json
-
     config_path = directory / CONFIG_NAME
     if not config_path.is_file():
         raise CheckpointError(f"{directory}: missing {CONFIG_NAME} (not an omg checkpoint, or a partial save)")
@@ -226,8 +225,6 @@ def read_checkpoint_config(directory: Path) -> CheckpointConfig:
         )
     if isinstance(raw, dict) and raw.get("feature_codec") != FEATURE_CODEC:
         raise CheckpointError(_codec_message(config_path, raw.get("feature_codec")))
-    import json
-
     try:
         # strict: JSON types must match the fields ("30" is not a frame rate); JSON arrays still fill tuples
         return CheckpointConfig.model_validate_json(json.dumps(raw), strict=True)
@@ -288,9 +285,6 @@ def load_pretrained(
     path_or_id: str | os.PathLike, *, device: torch.device | str = "cpu"
 ) -> tuple[OMGDenoiser, Normalizer | None, CheckpointConfig]:
     """Load a checkpoint directory (or hub id): the model in eval mode, its normalizer, its config."""
-    from omg_core.devices import parse_device
-    from omg_core.integrity import verify_checksums
-
     device = parse_device(device)
     directory = resolve_checkpoint_dir(path_or_id)
     verify_checksums(directory, what="checkpoint")

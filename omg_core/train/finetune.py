@@ -19,6 +19,7 @@ from omg_core.errors import CheckpointError, ConfigError
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import CheckpointConfig, load_pretrained
 from omg_core.motion.normalizer import Normalizer
+from omg_core.plugins.manager import get_modality, parse_modality_config
 
 __all__ = ["FinetuneSetup", "freeze_all_but", "prepare_finetune", "resolve_base"]
 
@@ -76,8 +77,6 @@ def prepare_finetune(
             weights fix the config).
         freeze_backbone: train only this modality's encoder and adapter.
     """
-    from omg_core.plugins import get_modality
-
     spec = get_modality(modality)  # fails early, with the registry's message, for an unknown name
     base_path = resolve_base(base)
     try:
@@ -113,8 +112,6 @@ def _reconfigure(model: OMGDenoiser, name: str, overrides: Mapping[str, Any]) ->
     Options that do not shape the weights (dropout, guidance scale) may change; the
     rebuilt module must accept the trained state dict exactly, else the overrides are refused.
     """
-    from omg_core.plugins import parse_modality_config
-
     existing = model.modality_configs[name]
     config = parse_modality_config({**existing.model_dump(), **overrides, "kind": name})
     module = model.spec(name).build_module(config, model.config.hidden_dim, model.config.num_layers)
