@@ -41,13 +41,8 @@ import torch
 
 from omg_core import limits
 from omg_core._version import __version__
-from omg_core.conditioning import Condition
-from omg_core.diffusion.guidance import (
-    DEFAULT_GUIDANCE_SCALE,
-    HISTORY_KEY,
-    Guidance,
-    ModalityGuidanceConfig,
-)
+from omg_core.conditioning import HISTORY_KEY, Condition
+from omg_core.diffusion.guidance import DEFAULT_GUIDANCE_SCALE, Guidance, ModalityGuidanceConfig
 from omg_core.diffusion.samplers import SamplerConfig, make_scheduler, sampler_config
 from omg_core.diffusion.sampling import clip_x0 as clamp_to_range
 from omg_core.errors import CheckpointError, ConfigError, MotionFormatError
