@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from omg_core.errors import ConfigError, OMGError
+from omg_core.runtime.results import GeneratedMotion
 
 __all__ = [
     "generate_timeline",
@@ -549,7 +550,7 @@ def generate_timeline(
     description: Any = None,
     **stream_options: Any,
 ) -> Any:
-    """``pipe.stream`` over ``timeline`` collected into a :class:`~omg_core.runtime.pipeline.GeneratedMotion`.
+    """``pipe.stream`` over ``timeline`` collected into a :class:`~omg_core.runtime.results.GeneratedMotion`.
 
     seconds: default the timeline's end; execute_seconds: default a whole plan per replan
     (one plan per chunk of a condition sequence, as the official offline pipeline does).
@@ -558,7 +559,6 @@ def generate_timeline(
     import time as _time
 
     from omg_core._version import __version__
-    from omg_core.runtime.pipeline import GeneratedMotion
 
     fps, horizon = pipe.fps, pipe.horizon
     plan_seconds = horizon / fps

@@ -32,7 +32,7 @@ import math
 import os
 import time
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -50,12 +50,13 @@ from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import CheckpointConfig
 from omg_core.motion import features
 from omg_core.motion.g1 import G1, QPOS_DIM
-from omg_core.motion.io import Motion, save_motion
+from omg_core.motion.io import Motion
 from omg_core.motion.normalizer import Normalizer
 from omg_core.motion.qpos import unit_root_qpos
 from omg_core.plugins.manager import UnknownModalityError, get_modality
 from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler
 from omg_core.runtime.profiles import PROFILES, SamplingProfile, sampling_profile
+from omg_core.runtime.results import GeneratedMotion  # re-exported: what OMG.generate returns
 from omg_core.runtime.streaming import (
     PlanContext,
     StreamChunk,
@@ -159,50 +160,6 @@ def _check_seam_blend(frames: Any) -> int:
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
         raise ConfigError(f"seam_blend_frames must be an int >= 0 (0: no blending), got {frames!r}")
     return frames
-
-
-# --------------------------------------------------------------------------- results
-
-
-@dataclass
-class GeneratedMotion:
-    """What :meth:`OMG.generate` returns.
-
-    qpos:     (T, 36) float32 world-frame G1 motion (root xyz, root quat wxyz, 29 joints).
-    features: (T, 125) the model's denormalized canonical features; each plan's frames
-              are relative to that plan's anchor (``anchors[i]`` for frames from ``plan_starts[i]``).
-    features_normalized: (T, 125) the same in the model's normalized space.
-    fps:      frames per second.
-    meta:     JSON-ready provenance: conditions, guidance, seed, steps, model, omg version, timings.
-    """
-
-    qpos: np.ndarray
-    features: np.ndarray
-    features_normalized: np.ndarray
-    fps: float
-    meta: dict[str, Any]
-    anchors: np.ndarray
-    plan_starts: list[int] = field(default_factory=list)
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.qpos.shape[0])
-
-    @property
-    def duration(self) -> float:
-        return self.num_frames / self.fps
-
-    def to_motion(self, *, body_pos: bool = True, robot: G1 | None = None) -> Motion:
-        """As a :class:`~omg_core.motion.io.Motion` (with FK body positions unless ``body_pos=False``)."""
-        bodies = None
-        if body_pos:
-            g1 = robot if robot is not None else G1.load()
-            bodies = g1.fk(self.qpos.astype(np.float64)).astype(np.float32)  # (T, 30, 3)
-        return Motion(qpos=self.qpos, fps=self.fps, body_pos=bodies, meta=dict(self.meta))
-
-    def save(self, path: str | os.PathLike, *, body_pos: bool = True, robot: G1 | None = None) -> Path:
-        """Write a ``MOTION.npz`` (qpos, fps, body_pos, meta) atomically; returns the path."""
-        return save_motion(path, self.to_motion(body_pos=body_pos, robot=robot))
 
 
 @dataclass
