@@ -31,6 +31,8 @@ from text_fixtures import TINY_WIDTH, build_tiny_t5, g1_moves_captions
 # What the built-in plugins register: the interface each declares, and the listing facts each documents.
 BUILTIN_INTERFACES = {"text": "context", "audio": "frame", "human_ref": "frame", "pico": "frame", "vision": "context"}
 BUILTIN_LISTED = {  # input_dim, dropout, guidance_scale, config fields
+    "text": (768, 0.3, 3.0, {"encoder": "google-t5/t5-base", "max_length": 50}),
+    "audio": (35, 0.1, 1.5, {}),
     "human_ref": (66, 0.5, 2.0, {}),
     "pico": (18, 0.1, 2.0, {}),
     "vision": (3 * 8 * 8, 0.1, 2.5, {"gate_init": 0.05, "commands": ["yellow", "blue", "red"]}),

@@ -9,7 +9,6 @@ temporary directory; one test uses the offline PyPI package
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -116,21 +115,6 @@ def test_from_encoder_reads_the_width(tiny_t5_dir):
     config = TextConfig.from_encoder(str(tiny_t5_dir), max_length=32)
     assert config.embed_dim == TINY_WIDTH and config.max_length == 32
     assert config.encoder == str(tiny_t5_dir)
-
-
-def test_plugins_list_json_shows_text():
-    from typer.testing import CliRunner
-
-    from omg_core.cli.main import app
-
-    result = CliRunner().invoke(app, ["plugins", "list", "--json"])
-    assert result.exit_code == 0, result.output
-    (entry,) = [entry for entry in json.loads(result.stdout) if entry["name"] == "text"]
-    assert entry["package"] == "omg" and entry["status"] == "ok"
-    (modality,) = entry["modalities"]
-    assert modality["interface"] == "context" and modality["input_dim"] == 768
-    assert modality["dropout"] == 0.3 and modality["guidance_scale"] == 3.0
-    assert modality["config"]["encoder"] == "google-t5/t5-base" and modality["config"]["max_length"] == 50
 
 
 def test_import_does_not_load_transformers():
