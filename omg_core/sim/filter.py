@@ -38,8 +38,8 @@ everything is there.
 
 Clips run in parallel in a pool of processes started with ``spawn`` (forking
 after torch has started its threads can deadlock the children); each worker
-gets the picklable reference source (the dataset step's opens the dataset
-memory-mapped) and compiles the MuJoCo scene once. Trackers
+receives the picklable reference source (the dataset step's source opens the
+dataset memory-mapped, once per process) and compiles the MuJoCo scene once. Trackers
 from plugins (``omg_register_trackers``) are available in the workers; a
 tracker registered in-process with :func:`~omg_core.sim.register_tracker`
 is only seen with ``workers=1`` (which runs in the calling process).
