@@ -9,7 +9,6 @@ temporary directory; one test uses the offline PyPI package
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -22,7 +21,7 @@ from omg_core.diffusion import HISTORY_KEY, DDIMScheduler, Guidance, ddim_sample
 from omg_core.model import Condition, drop
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import load_pretrained, save_pretrained
-from omg_core.plugins import ConditionError, get_modality, plugin_report
+from omg_core.plugins import ConditionError
 from omg_core.testing import check_modality
 from text_fixtures import EOS_ID, TINY_WIDTH, build_tiny_t5, g1_moves_captions
 from omg_modalities.text import (
@@ -36,6 +35,7 @@ from omg_modalities.text import (
     read_encoder_width,
     resolve_encoder_source,
 )
+from omg_core.plugins import resolve_modalities
 
 H, L, F = 60, 10, 125
 
@@ -115,32 +115,6 @@ def test_from_encoder_reads_the_width(tiny_t5_dir):
     config = TextConfig.from_encoder(str(tiny_t5_dir), max_length=32)
     assert config.embed_dim == TINY_WIDTH and config.max_length == 32
     assert config.encoder == str(tiny_t5_dir)
-
-
-def test_contract(spec, config):
-    check_modality(spec, config=config)
-
-
-def test_registered_through_the_omg_entry_point():
-    found = get_modality("text")
-    assert isinstance(found, TextSpec) and found.interface == "context"
-    (info,) = [info for info in plugin_report() if "text" in info.modalities]
-    assert info.package == "omg" and info.status == "ok" and info.entry_point == "omg_modalities.text"
-
-
-def test_plugins_list_json_shows_text():
-    from typer.testing import CliRunner
-
-    from omg_core.cli.main import app
-
-    result = CliRunner().invoke(app, ["plugins", "list", "--json"])
-    assert result.exit_code == 0, result.output
-    (entry,) = [entry for entry in json.loads(result.stdout) if entry["name"] == "text"]
-    assert entry["package"] == "omg" and entry["status"] == "ok"
-    (modality,) = entry["modalities"]
-    assert modality["interface"] == "context" and modality["input_dim"] == 768
-    assert modality["dropout"] == 0.3 and modality["guidance_scale"] == 3.0
-    assert modality["config"]["encoder"] == "google-t5/t5-base" and modality["config"]["max_length"] == 50
 
 
 def test_import_does_not_load_transformers():
@@ -323,7 +297,7 @@ def test_padding_is_masked(spec, config, captions):
     assert length == int(long.mask.sum()) and torch.equal(short.value[:, :length], long.value[:, :length])
 
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", [config]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities([config])).eval()
     with torch.no_grad():
         for p in model.modality_modules.parameters():
             p.add_(0.1 * torch.randn_like(p))
@@ -369,7 +343,7 @@ def _training_batch(spec: TextSpec, config: TextConfig, captions: list[str], bat
 
 def test_tiny_model_trains_one_step_and_generates(spec, config, captions):
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", [config])
+    model = OMGDenoiser("tiny", resolve_modalities([config]))
     scheduler = DDIMScheduler()
     x0, conditions, generator = _training_batch(spec, config, captions, batch=4, seed=0)
     optimizer = torch.optim.AdamW(model.optimizer_groups(weight_decay=0.01), lr=1e-3)
@@ -402,7 +376,7 @@ def test_tiny_model_trains_one_step_and_generates(spec, config, captions):
 
 def test_save_and_load_pretrained_identical_outputs(spec, config, captions, tmp_path):
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", [config]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities([config])).eval()
     with torch.no_grad():
         for p in model.modality_modules.parameters():
             p.add_(0.1 * torch.randn_like(p))

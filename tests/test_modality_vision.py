@@ -7,7 +7,6 @@ and real g1-moves poses from ../shared/data/g1-moves.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -20,16 +19,14 @@ import pytest
 import torch
 from PIL import Image
 from pydantic import ValidationError
-from typer.testing import CliRunner
 
-from omg_core.cli.main import app
 from omg_core.diffusion import HISTORY_KEY, DDIMScheduler, Guidance, ddim_sample, x0_mse
 from omg_core.errors import ConfigError, MotionFormatError
 from omg_core.model import Condition, ModelInputError, drop
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import load_pretrained, save_pretrained
 from omg_core.motion.rotations import quat_from_yaw, quat_mul, quat_yaw
-from omg_core.plugins import ConditionError, get_modality, modality_provider
+from omg_core.plugins import ConditionError
 from omg_core.testing import check_modality
 from omg_modalities.vision import (
     VisionConfig,
@@ -43,6 +40,7 @@ from omg_modalities.vision.camera import VisionRenderError, available_backend
 from omg_modalities.vision.encoder import patchify
 from omg_modalities.vision.scene import TargetSquare, VisionSceneConfig
 from omg_modalities.vision.spec import example_image
+from omg_core.plugins import resolve_modalities
 
 H, L, F = 60, 10, 125
 STAND = np.array([0.0, 0.0, 0.793, 1.0, 0.0, 0.0, 0.0] + [0.0] * 29)  # pelvis height of the G1 MJCF's home pose
@@ -77,28 +75,9 @@ COLOR_INDEX = {"yellow": 0, "blue": 1, "red": 2}
 # --------------------------------------------------------------------------- contract and registration
 
 
-def test_contract_default_config():
-    check_modality(VisionSpec())
-
-
-def test_contract_small_config_without_transformer():
+def test_contract_small_config_without_transformer():  # the default config: tests/test_modality_contracts.py
     config = VisionConfig(patch_size=16, embed_dim=16, depth=0, num_heads=2, commands=("left", "right"))
     check_modality(VisionSpec(), config=config, hidden_dim=48, num_layers=3)
-
-
-def test_registered_through_the_omg_entry_point():
-    spec = get_modality("vision")
-    assert isinstance(spec, VisionSpec) and spec.interface == "context"
-    assert modality_provider("vision").package == "omg"
-    result = CliRunner().invoke(app, ["plugins", "list", "--json"])
-    assert result.exit_code == 0, result.output
-    entries = [entry for entry in json.loads(result.output) if "vision" in [m["name"] for m in entry["modalities"]]]
-    assert len(entries) == 1 and entries[0]["package"] == "omg" and entries[0]["status"] == "ok"
-    (listed,) = [m for m in entries[0]["modalities"] if m["name"] == "vision"]
-    assert listed["interface"] == "context"
-    assert listed["input_dim"] == 3 * 8 * 8
-    assert listed["dropout"] == 0.1 and listed["guidance_scale"] == 2.5
-    assert listed["config"]["gate_init"] == 0.05 and listed["config"]["commands"] == ["yellow", "blue", "red"]
 
 
 def test_plugin_import_does_not_load_mujoco():
@@ -508,7 +487,7 @@ def test_tiny_model_trains_one_step_and_generates(source, request, motion_window
     windows, motion = motion_windows
     images = _images(source, request, windows)
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", ["vision"])
+    model = OMGDenoiser("tiny", resolve_modalities(["vision"]))
     conditions, x0 = _batch(images, ["yellow", "blue", "red", "blue"], motion)
     scheduler = DDIMScheduler()
     optimizer = torch.optim.AdamW(model.optimizer_groups(weight_decay=0.01), lr=1e-3)
@@ -549,7 +528,7 @@ def test_tiny_model_trains_one_step_and_generates(source, request, motion_window
 def test_dropped_vision_equals_no_vision(motion_windows):
     windows, motion = motion_windows
     torch.manual_seed(0)
-    model = OMGDenoiser("tiny", ["vision"]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities(["vision"])).eval()
     conditions, x0 = _batch(_images("synthetic", None, windows), ["yellow", "blue", "red", "blue"], motion)
     t = torch.full((4,), 500)
     keep = torch.tensor([True, False, True, False])
@@ -565,7 +544,7 @@ def test_save_and_load_pretrained_gives_identical_outputs(tmp_path, motion_windo
     windows, motion = motion_windows
     torch.manual_seed(0)
     config = VisionConfig(depth=1, embed_dim=64, commands=("yellow", "blue", "red"))
-    model = OMGDenoiser("tiny", [config]).eval()
+    model = OMGDenoiser("tiny", resolve_modalities([config])).eval()
     generator = torch.Generator().manual_seed(3)
     with torch.no_grad():  # as if trained: move the vision weights off their init
         for parameter in model.modality_modules["vision"].parameters():

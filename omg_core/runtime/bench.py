@@ -45,7 +45,6 @@ from __future__ import annotations
 import os
 import platform
 import statistics
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -56,9 +55,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
 from omg_core._version import __version__
-from omg_core.diffusion.guidance import DEFAULT_GUIDANCE_SCALE, HISTORY_KEY, Guidance
+from omg_core.conditioning import HISTORY_KEY, Condition
+from omg_core.diffusion.guidance import DEFAULT_GUIDANCE_SCALE, Guidance
 from omg_core.errors import ConfigError
-from omg_core.model.conditioning import Condition
 from omg_core.model.config import PRESETS
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.runtime.acceleration import (
@@ -74,6 +73,7 @@ from omg_core.runtime.bench_modality import (  # noqa: F401 - BenchTextSpec re-e
     BenchTextSpec,
     bench_modality,
 )
+from omg_core.plugins.manager import resolve_modalities
 from omg_core.runtime.quality import QualityRow
 
 __all__ = [
@@ -335,7 +335,7 @@ def run_bench(
         else:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)
-                denoiser = OMGDenoiser(preset, [BenchTextConfig()]).to(device).eval()
+                denoiser = OMGDenoiser(preset, resolve_modalities([BenchTextConfig()])).to(device).eval()
             tokens = text_tokens
             generator = torch.Generator().manual_seed(seed + 1)
             conditions = {
@@ -578,13 +578,3 @@ def format_decision(decision: AutoDecision) -> list[str]:
     header = ["candidate (one CFG call)", "ms", "max |Δ|", "rel RMS", "sample rel RMS", "sample jerk", "in bound", "note"]
     return ["", *_table(header, body)]
 
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m omg_core.runtime.bench`` (same options as ``omg bench``)."""
-    from omg_core.cli.main import main as cli_main
-
-    return cli_main(["bench", *(argv if argv is not None else sys.argv[1:])])
-
-
-if __name__ == "__main__":
-    sys.exit(main())
