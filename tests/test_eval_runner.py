@@ -20,12 +20,8 @@ from text_fixtures import build_tiny_t5, g1_moves_captions
 
 from omg_core.cli.main import main
 from omg_core.eval.report import TASK_COLUMNS
-from omg_core.eval.runner import (
-    PICO_PROXY_DEVICES,
-    EvalConfig,
-    pico_proxy_keypoints,
-    run_eval,
-)
+from omg_core.eval.proxy_devices import proxy_device_poses as pico_proxy_keypoints
+from omg_core.eval.runner import EvalConfig, run_eval
 from omg_core.motion.g1 import G1
 from omg_core.motion.io import load_motion
 
@@ -190,7 +186,7 @@ def test_the_table_prints_and_errors_are_one_line(work, evaluator, capsys):
                  "--split", "train"]) == 2
     assert "no manifest.json" in capsys.readouterr().err
     assert main(["eval", "--data", str(work["dataset"]), "--task", "dance"]) == 2
-    assert "--task must be one of" in capsys.readouterr().err
+    assert "unknown eval task 'dance'" in capsys.readouterr().err
     assert main(["eval", "--data", str(work["dataset"]), "--task", "pico"]) == 2  # no model, no motions
     assert "exactly one of a model" in capsys.readouterr().err
     # The default split is val: this dataset has none.
@@ -209,12 +205,8 @@ def test_manifest_only_and_seeded_selection(work, tmp_path):
 
 
 def test_pico_proxy_matches_the_pico_plugin(work):
-    from omg_modalities.pico.proxy import (
-        G1_PROXY_DEVICE_FRAMES,
-        g1_proxy_pico_keypoints,
-    )
+    from omg_modalities.pico.proxy import g1_proxy_pico_keypoints
 
-    assert PICO_PROXY_DEVICES == G1_PROXY_DEVICE_FRAMES
     g1 = G1.load()
     qpos = load_motion(Path(work["root"]) / "moves" / "B_HandsUp.csv").qpos[:30].astype(np.float64)
     ours = pico_proxy_keypoints(qpos, g1)
@@ -278,15 +270,17 @@ def test_several_draws_per_window_add_best_and_mean_of_k(work, tmp_path, capsys)
     g1 = G1.load()
     pipe = OMG.from_pretrained(work["run"], robot=g1)
     from omg_core.data import WindowDataset
-    from omg_core.eval.runner import _condition_inputs
+    from omg_core.eval.tasks import TaskContext, get_eval_task
 
     dataset = WindowDataset(work["dataset"], split="train", normalize=False)
+    task = get_eval_task("human_ref")
+    context = TaskContext(dataset, one.samples, np.zeros(0), g1, 30.0, one.config)
     windows = dataset.get_batch([sample.window for sample in one.samples])
     qpos = windows["qpos"].numpy().astype(np.float64)
     draws = np.stack([
         np.stack([
             pipe.generate(history=qpos[i, :10], seconds=2.0, seed=5 + i + k * 3, steps=2,
-                          **_condition_inputs("human_ref", dataset, sample, qpos[i, 10:], g1)).qpos[:60]
+                          **task.inputs(sample, context, qpos[i, 10:])).qpos[:60]
             for k in range(3)
         ])
         for i, sample in enumerate(one.samples)

@@ -51,15 +51,16 @@ def test_plugin_option_is_the_same_as_input(run_dir, tmp_path, capsys):
 def test_help_lists_the_plugin_options(plugin, capsys):
     code, out, _ = _run(capsys, ["generate", "--help"])
     assert code == 0
-    assert "Plugin modality options" in out
+    assert "Modality options" in out
     assert "--tag VALUE" in out and "--constant VALUE" in out and "omg-constant" in out
-    assert "--text VALUE" not in out and "--pico VALUE" not in out  # built-ins keep their dedicated options
+    # the built-ins are plugins like any other: the same generic options, and their own declared ones
+    assert "--text VALUE" in out and "--pico VALUE" in out and "--human-ref-fps VALUE" in out
 
 
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--out", "x.npz", "--foo", "1"], "No such option: --foo. Plugin modality options: "),
+        (["--out", "x.npz", "--foo", "1"], "No such option: --foo. Modality options: "),
         (["--out", "x.npz", "--tag"], "Option '--tag' requires a VALUE"),
         (["--out", "x.npz", "stray"], "unexpected argument 'stray'"),
         (["--tag", "dance"], "give --out MOTION.npz, --render"),

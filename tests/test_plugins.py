@@ -145,6 +145,81 @@ def test_hook_omg_register_trackers():
         get_tracker("hold_reference")
 
 
+def test_hook_omg_register_eval_tasks():
+    from omg_core.eval.tasks import EvalTask, get_eval_task
+    from omg_core.plugins import list_eval_tasks
+
+    class HoldTask(EvalTask):
+        name = "hold"
+        modality = "hold"
+
+    class Plugin:
+        @hookimpl
+        def omg_register_eval_tasks(self, register):
+            register(HoldTask())
+
+    with registered_plugin(Plugin(), name="tasks") as info:
+        assert info.eval_tasks == ("hold",) and info.modalities == ()
+        assert isinstance(get_eval_task("hold"), HoldTask) and "hold" in list_eval_tasks()
+        with pytest.raises(PluginError, match='duplicate eval task "hold".*in-process plugin "tasks"'):
+            register_plugin(Plugin(), name="tasks-again")
+    with pytest.raises(ConfigError, match="unknown eval task 'hold'"):
+        get_eval_task("hold")
+
+
+@pytest.mark.parametrize(
+    ("task", "message"),
+    [
+        ("not a task", "expects an EvalTask instance"),
+        ("class", "register an instance"),
+        ("rollout", "is the core's own"),
+        ("Bad", "expected a lowercase identifier"),
+    ],
+)
+def test_invalid_eval_task_registration(task, message):
+    from omg_core.eval.tasks import EvalTask
+
+    class Named(EvalTask):
+        name = "rollout" if task == "rollout" else ("Bad" if task == "Bad" else "named")
+        modality = "named"
+
+    value = {"not a task": "not a task", "class": Named}.get(task, Named())
+
+    class Plugin:
+        @hookimpl
+        def omg_register_eval_tasks(self, register):
+            register(value)
+
+    with pytest.raises(PluginError, match=message):
+        register_plugin(Plugin(), name="bad-task")
+
+
+def test_signal_names_are_unique_and_not_reserved():
+    from omg_core.plugins import SignalSpec
+    from omg_core.plugins.signals import validate_signal_spec
+
+    for name, message in (("qpos", "reserved"), ("imu_mask", "reserved"), ("Imu", "invalid signal name")):
+        with pytest.raises(PluginError, match=message):
+            validate_signal_spec(SignalSpec(name, 3), "test")
+    with pytest.raises(PluginError, match="frame_shape"):
+        validate_signal_spec(SignalSpec("joints", 66, frame_shape=(22, 2)), "test")
+    assert validate_signal_spec(SignalSpec("joints", 66, frame_shape=(22, 3)), "test").shape == (22, 3)
+
+
+def test_every_signal_spec_and_eval_task_member_is_documented():
+    import dataclasses
+
+    from omg_core.eval.tasks import EvalTask
+    from omg_core.plugins import SignalSpec
+
+    documented = {heading.split("(")[0] for heading in _doc_headings()}
+    fields = {f"SignalSpec.{field.name}" for field in dataclasses.fields(SignalSpec)}
+    members = {f"EvalTask.{name}" for name in vars(EvalTask) if not name.startswith("_")}
+    members |= {f"EvalTask.{name}" for name in EvalTask.__annotations__}
+    missing = sorted((fields | members) - documented)
+    assert not missing, f"SignalSpec / EvalTask members without a heading in {DOCS}: {missing}"
+
+
 @pytest.mark.parametrize(
     ("name", "factory", "message"),
     [
@@ -164,7 +239,7 @@ def test_invalid_tracker_registration(name, factory, message):
 
 
 def test_hookspecs_and_markers():
-    assert manager._HOOK_NAMES == ("omg_register_modalities", "omg_register_trackers")
+    assert manager._HOOK_NAMES == ("omg_register_eval_tasks", "omg_register_modalities", "omg_register_trackers")
     assert all(pm.hook.__dict__[name].has_spec() for name in manager._HOOK_NAMES)
     assert hookimpl.project_name == "omg"
 

@@ -104,6 +104,8 @@ def print_summary(summary: dict[str, Any], console: Console, title: str | None =
     )
     human = modalities["human_ref"]
     table.add_row("human_ref", str(human["clips"]), f"{human['frames']} frames")
+    for name, signal in summary.get("signals", {}).items():
+        table.add_row(f"signal {name}", str(signal["clips"]), f"{signal['frames']} frames x {signal['channels']} channels")
     console.print(table)
 
 
@@ -167,6 +169,16 @@ def build(
         float | None,
         typer.Option("--source-fps", help="Rate of sources that record none (g1-csv: 60).", show_default=False),
     ] = None,
+    modality_data: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--modality-data",
+            help="NAME=DIR: recorded signals of a plugin modality (or one signal) NAME, as DIR/<clip name>.<signal>.npy "
+            "or DIR/<clip name>.npy (clip name: the motion file's path in its source folder, without suffix); "
+            "repeatable. Without it, <clip>.<signal>.npy next to each motion file is used.",
+            show_default=False,
+        ),
+    ] = None,
     overwrite: Annotated[
         bool,
         typer.Option(
@@ -186,8 +198,17 @@ def build(
     from omg_core.data.options import BuildOptions
     from omg_core.errors import ConfigError
 
+    folders: dict[str, Path] = {}
+    for pair in modality_data or []:
+        name, sep, folder = pair.partition("=")
+        if not sep or not name.strip() or not folder.strip():
+            raise ConfigError(f"--modality-data {pair!r}: expected NAME=DIR, e.g. --modality-data imu=recordings/imu")
+        if name.strip() in folders:
+            raise ConfigError(f"--modality-data: {name.strip()!r} is given twice")
+        folders[name.strip()] = Path(folder.strip())
     try:
         options = BuildOptions(
+            modality_data=folders,
             format=source_format,
             fps=fps,
             source_fps=source_fps,

@@ -71,7 +71,12 @@ def evaluate(
     ] = None,
     task: Annotated[
         str | None,
-        typer.Option("--task", "-t", help="text | audio | human_ref | pico | rollout (30 s of replanning per window)"),
+        typer.Option(
+            "--task",
+            "-t",
+            help="A task the installed plugins register (omg plugins list; built-in: text, audio, human_ref, pico) "
+            "or rollout (30 s of replanning per window).",
+        ),
     ] = None,
     model: Annotated[str | None, typer.Option("--model", "-m", help="Checkpoint directory or hub id to evaluate.")] = None,
     motions: Annotated[
@@ -200,7 +205,6 @@ def evaluate(
     from omg_core.eval.rollout import UprightCriteria
     from omg_core.eval.runner import (
         BASELINES,
-        TASKS,
         EvalConfig,
         run_eval,
         write_manifest_only,
@@ -208,8 +212,10 @@ def evaluate(
 
     if data is None:
         raise ConfigError("omg eval: --data DATASET is required (see `omg eval --help`)")
-    if task not in TASKS:
-        raise ConfigError(f"omg eval: --task must be one of {', '.join(TASKS)}, got {task!r}")
+    from omg_core.eval.tasks import ROLLOUT_TASK, get_eval_task
+
+    if task != ROLLOUT_TASK:
+        get_eval_task(task)  # unknown names: the error lists the registered tasks
     if split not in ("val", "train", "all"):
         raise ConfigError(f"omg eval: --split must be val, train or all, got {split!r}")
     if baseline not in BASELINES:

@@ -1,11 +1,14 @@
 """``omg generate``: sample G1 motion from a checkpoint and raw modality inputs, write a MOTION.npz and/or a render.
 
-Every installed modality is reachable from the command line: the built-ins
-through their own options (``--text``, ``--audio``, ``--human-ref``,
-``--pico``), any other (a plugin's) as ``--NAME VALUE`` (underscores as
-dashes) or ``--input NAME=VALUE``. Those options cannot be typer parameters
-(plugins are only known at run time), so the command accepts extra options and
-parses them itself against the registry; ``--help`` lists them in its epilog.
+Every installed modality — built-in or a third party's, all plugins alike — is
+reachable from the command line as ``--NAME VALUE`` (underscores as dashes, e.g.
+``--text "a karate kick"``, ``--human-ref joints.npy``) or ``--input NAME=VALUE``;
+the value goes through the modality's ``from_cli``. A modality may declare
+options of its own (:attr:`~omg_core.plugins.ModalitySpec.cli_options`), given
+as ``--NAME-OPTION VALUE`` (e.g. ``--human-ref-fps 60``). Those options cannot be
+typer parameters (plugins are only known at run time), so the command accepts
+extra options and parses them itself against the registry; ``--help`` lists them
+in its epilog.
 """
 
 from __future__ import annotations
@@ -19,10 +22,6 @@ from typer.core import TyperCommand
 
 from omg_core.cli.options import JsonOption, RobotOption
 
-# Modalities with a dedicated option above; every other registered modality gets --NAME.
-DEDICATED_OPTIONS = ("text", "audio", "human_ref", "pico")
-
-
 def register(app: typer.Typer) -> None:
     app.command(
         "generate",
@@ -31,19 +30,22 @@ def register(app: typer.Typer) -> None:
     )(generate)
 
 
-def plugin_options(command_options: set[str] | frozenset[str] = frozenset()) -> dict[str, str]:
-    """``{"--flag": modality}`` for every registered modality without a dedicated option.
+def plugin_options(command_options: set[str] | frozenset[str] = frozenset()) -> dict[str, tuple[str, str | None]]:
+    """``{"--flag": (modality, option)}`` for every registered modality (option None) and each of its ``cli_options``.
 
-    A modality whose flag would shadow one of the command's own options
-    (``command_options``) is left out: it stays reachable as ``--input NAME=VALUE``.
+    A flag that would shadow one of the command's own options (``command_options``) is left out: the modality
+    stays reachable as ``--input NAME=VALUE``.
     """
     from omg_core.plugins import list_modalities
 
-    flags = {}
-    for name in sorted(list_modalities()):
+    flags: dict[str, tuple[str, str | None]] = {}
+    for name, spec in list_modalities().items():
         flag = "--" + name.replace("_", "-")
-        if name not in DEDICATED_OPTIONS and flag not in command_options:
-            flags[flag] = name
+        if flag in command_options:
+            continue
+        flags[flag] = (name, None)
+        for option, _ in spec.cli_options:
+            flags[f"{flag}-{option.replace('_', '-')}"] = (name, option)
     return flags
 
 
@@ -76,26 +78,32 @@ class _GenerateCommand(TyperCommand):
 
 
 def _plugin_epilog(command: Any) -> str:
-    from omg_core.plugins import modality_provider
+    from omg_core.plugins import get_modality, modality_provider
 
     try:
         flags = plugin_options(_command_options(command))
     except Exception as exc:  # help must work even when the plugin registry cannot load
-        return f"Plugin modality options unavailable: {exc}"
+        return f"Modality options unavailable: {exc}"
     if not flags:
-        return "Plugin modality options: none installed (omg plugins list)."
+        return "Modality options: none installed (omg plugins list)."
     lines = []
-    for flag, name in flags.items():
+    for flag, (name, option) in flags.items():
+        spec = get_modality(name)
+        if option is not None:
+            text = dict(spec.cli_options)[option]
+            lines.append(f"{flag} VALUE: {text} (modality '{name}')")
+            continue
         info = modality_provider(name)
         package = info.package or info.name
-        lines.append(f"{flag} VALUE: modality '{name}' from {package} (same as --input {name}=VALUE)")
-    return "Plugin modality options (from the installed plugins):\n\n" + "\n\n".join(lines)
+        what = f"{spec.cli_help}; " if spec.cli_help else ""
+        lines.append(f"{flag} VALUE: {what}modality '{name}' from {package} (same as --input {name}=VALUE)")
+    return "Modality options (from the installed plugins):\n\n" + "\n\n".join(lines)
 
 
-def _parse_plugin_args(ctx: typer.Context, args: list[str]) -> list[tuple[str, str, str]]:
-    """``[(modality, value, how it was given)]`` from the extra arguments ``--NAME VALUE`` / ``--NAME=VALUE``."""
+def _parse_plugin_args(ctx: typer.Context, args: list[str]) -> list[tuple[str, str, str, str | None]]:
+    """``[(modality, value, how it was given, option)]`` from the extra arguments ``--NAME VALUE`` / ``--NAME=VALUE``."""
     flags = plugin_options(_command_options(ctx.command))
-    parsed: list[tuple[str, str, str]] = []
+    parsed: list[tuple[str, str, str, str | None]] = []
     index = 0
     while index < len(args):
         arg = args[index]
@@ -104,48 +112,62 @@ def _parse_plugin_args(ctx: typer.Context, args: list[str]) -> list[tuple[str, s
             ctx.fail(f"unexpected argument {arg!r} (omg generate takes options only; see --help)")
         if flag not in flags:
             available = ", ".join(flags) or "none installed"
-            ctx.fail(f"No such option: {flag}. Plugin modality options: {available} (see omg generate --help)")
+            ctx.fail(f"No such option: {flag}. Modality options: {available} (see omg generate --help)")
         if not sep:
             index += 1
             if index >= len(args):
                 ctx.fail(f"Option '{flag}' requires a VALUE")
             value = args[index]
-        parsed.append((flags[flag], value, flag))
+        name, option = flags[flag]
+        parsed.append((name, value, flag, option))
         index += 1
     return parsed
 
 
-def _parse_inputs(pairs: list[str]) -> list[tuple[str, str, str]]:
+def _parse_inputs(pairs: list[str]) -> list[tuple[str, str, str, str | None]]:
     from omg_core.errors import ConfigError
 
-    inputs: list[tuple[str, str, str]] = []
+    inputs: list[tuple[str, str, str, str | None]] = []
     for pair in pairs:
         name, sep, value = pair.partition("=")
         name = name.strip()
         if not sep or not name:
             raise ConfigError(f"--input {pair!r}: expected NAME=VALUE, e.g. --input vision=frame.png")
-        inputs.append((name, value, "--input"))
+        inputs.append((name, value, "--input", None))
     return inputs
 
 
-def _raw_inputs(given: list[tuple[str, str, str]]) -> dict[str, Any]:
-    """``{modality: raw input}``: each command-line value through its spec's ``from_cli`` (errors name the option)."""
+def _raw_inputs(given: list[tuple[str, str, str, str | None]]) -> dict[str, Any]:
+    """``{modality: raw input}``: each command-line value (and its options) through its spec's ``from_cli``."""
     from omg_core.errors import ConfigError, OMGError
     from omg_core.plugins import get_modality
 
+    values: dict[str, tuple[str, str]] = {}
+    options: dict[str, dict[str, tuple[str, str]]] = {}
+    for name, value, how, option in given:
+        if option is not None:
+            if option in options.setdefault(name, {}):
+                raise ConfigError(f"{how} is given twice")
+            options[name][option] = (value, how)
+            continue
+        if name in values:
+            raise ConfigError(f"modality {name!r} is given twice ({values[name][1]} and {how})")
+        get_modality(name)  # unknown names: the registry's message lists the available ones
+        values[name] = (value, how)
     inputs: dict[str, Any] = {}
-    where: dict[str, str] = {}
-    for name, value, how in given:
-        if name in inputs:
-            raise ConfigError(f"modality {name!r} is given twice ({where[name]} and {how})")
-        spec = get_modality(name)  # unknown names: the registry's message lists the available ones
+    for name, extra in options.items():
+        if name not in values:
+            flag = next(iter(extra.values()))[1]
+            raise ConfigError(f"{flag} needs --{name.replace('_', '-')} (or --input {name}=VALUE)")
+    for name, (value, how) in values.items():
+        spec = get_modality(name)
+        given_options = {option: text for option, (text, _) in options.get(name, {}).items()}
         try:
-            inputs[name] = spec.from_cli(value)
+            inputs[name] = spec.from_cli_options(value, given_options) if given_options else spec.from_cli(value)
         except OMGError:
             raise
         except Exception as exc:
             raise ConfigError(f"{how} {name}: {type(exc).__name__}: {exc}") from exc
-        where[name] = how
     return inputs
 
 
@@ -158,24 +180,6 @@ def generate(
     model: Annotated[
         str | None,
         typer.Option("--model", "-m", help="Checkpoint directory or hub id (default: the model shipped with omg)."),
-    ] = None,
-    text: Annotated[str | None, typer.Option("--text", help="Text prompt (modality 'text').")] = None,
-    audio: Annotated[
-        Path | None, typer.Option("--audio", help="Music or speech file (WAV/OGG/FLAC...; modality 'audio').")
-    ] = None,
-    human_ref: Annotated[
-        Path | None,
-        typer.Option(
-            "--human-ref",
-            help="Human reference joints (.npy/.npz; modality 'human_ref'); placed at the robot "
-            "(align_to_anchor) at every plan.",
-        ),
-    ] = None,
-    human_ref_fps: Annotated[
-        float | None, typer.Option("--human-ref-fps", min=1e-3, help="Frame rate of a --human-ref .npy file.")
-    ] = None,
-    pico: Annotated[
-        Path | None, typer.Option("--pico", help="Pico VR keypoints recording (.npz; modality 'pico').")
     ] = None,
     inputs: Annotated[
         list[str] | None,
@@ -293,7 +297,7 @@ def generate(
     """Generate motion with MODEL conditioned on the given inputs; write it to OUT and/or draw it to RENDER.
 
     Motion longer than the model's 2 s horizon is generated by replanning from the generated motion.
-    A plugin's modality NAME takes --NAME VALUE (listed below).
+    Every installed modality NAME takes --NAME VALUE (listed below).
     """
     from omg_core import limits
     from omg_core.errors import ConfigError
@@ -320,27 +324,6 @@ def generate(
     if plugin_given is None:  # invoked without _GenerateCommand's parsing (e.g. registered elsewhere)
         plugin_given = _parse_plugin_args(ctx, list(ctx.args))
     modality_inputs: dict[str, Any] = _raw_inputs(_parse_inputs(inputs or []) + plugin_given)
-    named = {
-        "text": text,
-        "audio": None if audio is None else str(audio),
-        "human_ref": None
-        if human_ref is None
-        else {
-            "path": str(human_ref),
-            "align_to_anchor": True,
-            **({"fps": human_ref_fps} if human_ref_fps is not None else {}),
-        },
-        "pico": None if pico is None else {"path": str(pico)},
-    }
-    for name, value in named.items():
-        if value is None:
-            continue
-        if name in modality_inputs:
-            raise ConfigError(f"modality {name!r} is given both as --{name.replace('_', '-')} and --input")
-        modality_inputs[name] = value
-    if human_ref_fps is not None and human_ref is None:
-        raise ConfigError("--human-ref-fps needs --human-ref")
-
     from omg_core.diffusion.samplers import parse_sampler
 
     if backend not in ("auto", "torch", "onnxruntime"):

@@ -31,6 +31,7 @@ from omg_core.data.errors import ClipRejected, DatasetError, DatasetOverwriteErr
 from omg_core.data.options import BuildOptions
 from omg_core.data.records import Rejection, SourceClip, SourceItem, TextSpan
 from omg_core.data.segment import segment_clip
+from omg_core.data.signals import signal_arrays
 from omg_core.data.sidecars import file_sha256
 from omg_core.data.sources import SourceReader, open_source
 from omg_core.data.store import (
@@ -122,6 +123,7 @@ def prepare_clip(clip: SourceClip, g1: G1, options: BuildOptions) -> tuple[ClipA
         audio_mask=clip.audio_mask,
         human=clip.human,
         human_mask=clip.human_mask,
+        signals=signal_arrays(clip.signals),
     )
     issues = [issue.to_dict() for issue in (*clip.issues, *report.issues)]
     meta: dict[str, Any] = {
@@ -144,12 +146,16 @@ def prepare_clip(clip: SourceClip, g1: G1, options: BuildOptions) -> tuple[ClipA
             "audio_frames": int(clip.audio_mask.sum()) if clip.audio_mask is not None else 0,
             "audio_ref": clip.audio is not None,
             "human_frames": int(clip.human_mask.sum()) if clip.human_mask is not None else 0,
+            "signals": {name: int(stored.mask.sum()) for name, stored in sorted(clip.signals.items())},
         },
     }
     return arrays, meta
 
 
 # --------------------------------------------------------------------------- cache
+
+
+_SIGNAL_PREFIX = "signal."  # cache .npz member names of plugin signals (never a ClipArrays field name)
 
 
 class _ClipCache:
@@ -174,11 +180,13 @@ class _ClipCache:
     def arrays(self, key: str) -> ClipArrays:
         with np.load(self.root / f"{key}.npz", allow_pickle=False) as data:
             found = {name: data[name] for name in data.files}
-        return ClipArrays(**found)
+        signals = {name[len(_SIGNAL_PREFIX) :]: found.pop(name) for name in list(found) if name.startswith(_SIGNAL_PREFIX)}
+        return ClipArrays(**found, signals=signals)
 
     def put(self, key: str, arrays: ClipArrays | None, entry: dict[str, Any]) -> None:
         if arrays is not None:
-            payload = {k: v for k, v in vars(arrays).items() if v is not None}
+            payload = {k: v for k, v in vars(arrays).items() if v is not None and k != "signals"}
+            payload.update({_SIGNAL_PREFIX + name: value for name, value in arrays.signals.items()})
             with atomic_write(self.root / f"{key}.npz") as handle:
                 np.savez(handle, **payload)
         write_json_atomic(self.root / f"{key}.json", entry)
@@ -322,6 +330,10 @@ def _build_locked(
         "world_features": "[root pos, root rot6d (rows 0, 1), 29 joints, 29 FK link positions] in the world frame, "
         "125 channels in the canonical feature layout; canonicalized per window at load time",
         "feature_codec": FEATURE_CODEC,
+        # every installed signal; write_dataset keeps those some clip has
+        "signals": {
+            name: spec.describe() for reader in readers for name, spec in sorted(getattr(reader, "signals", {}).items())
+        },
     }
     write_dataset(
         out,

@@ -25,7 +25,16 @@ import math
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, TypeAdapter, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from omg_core.data.errors import DatasetError, DatasetIncompleteError
 
@@ -41,11 +50,13 @@ __all__ = [
 
 FILE_NAME_PATTERN = (
     r"^(clips\.json|segments\.npy|captions\.json|report\.json|normalizer\.safetensors|"
-    r"shards/(qpos|world|audio|audio_mask|human|human_mask)-[0-9]{5}\.npy)$"
+    r"shards/[a-z][a-z0-9_]{0,63}-[0-9]{5}\.npy)$"
 )
 Hex64 = Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{64}$")]
 FileName = Annotated[str, StringConstraints(pattern=FILE_NAME_PATTERN)]
-ShardKind = Literal["qpos", "world", "audio", "audio_mask", "human", "human_mask"]
+# the core's kinds; any other kind must be a recorded signal the manifest describes (``signals``), or its mask
+CORE_SHARD_KINDS = ("qpos", "world", "audio", "audio_mask", "human", "human_mask")
+ShardKind = Annotated[str, StringConstraints(pattern=r"^[a-z][a-z0-9_]{0,63}$")]
 
 
 class _Strict(BaseModel):
@@ -74,6 +85,14 @@ class CountsRecord(_Strict):
     split_clips: dict[str, Annotated[int, Field(ge=0)]] = Field(default_factory=dict)
 
 
+class SignalRecord(_Strict):
+    """A recorded plugin signal of the dataset (:mod:`omg_core.plugins.signals`): its stored layout."""
+
+    channels: int = Field(ge=1, le=1 << 16)
+    dtype: Literal["float32"]
+    description: str = Field("", max_length=4096)
+
+
 class DatasetManifest(_Strict):
     """``manifest.json`` of an ``omg-dataset``."""
 
@@ -92,6 +111,9 @@ class DatasetManifest(_Strict):
     feature_codec: str | None = None  # the 125-D feature convention of the world shards (newer formats)
     num_shards: int = Field(ge=0)
     shard_kinds: list[ShardKind] = Field(min_length=2)
+    signals: dict[Annotated[str, StringConstraints(pattern=r"^[a-z][a-z0-9_]{0,47}$")], SignalRecord] = Field(
+        default_factory=dict
+    )
     report: dict[str, Any]
     counts: CountsRecord
     normalizer: dict[str, Any] = Field(default_factory=dict)
@@ -106,6 +128,20 @@ class DatasetManifest(_Strict):
         if "qpos" not in kinds or "world" not in kinds or len(set(kinds)) != len(kinds):
             raise ValueError(f"must list 'qpos' and 'world' once each, got {kinds}")
         return kinds
+
+    @model_validator(mode="after")
+    def _kinds_are_known(self) -> DatasetManifest:
+        for kind in self.shard_kinds:
+            signal = kind[: -len("_mask")] if kind.endswith("_mask") else kind
+            if kind not in CORE_SHARD_KINDS and signal not in self.signals:
+                raise ValueError(
+                    f"shard kind {kind!r} is neither a core kind nor a signal described in 'signals' "
+                    f"({sorted(self.signals) or 'none'})"
+                )
+        for name in self.signals:
+            if name not in self.shard_kinds or f"{name}_mask" not in self.shard_kinds:
+                raise ValueError(f"signal {name!r} is described in 'signals' but its shard kinds are not listed")
+        return self
 
 
 def manifest_digest(manifest: dict[str, Any]) -> str:

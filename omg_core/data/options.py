@@ -129,6 +129,11 @@ class BuildOptions(BaseModel):
         None, gt=0.0, description="Frame rate of sources that record none (g1-csv: 60, qpos-npz without fps: 30)."
     )
     captions: Path | None = Field(None, description="captions.json: {clip: {captions: [...], category, ...}}.")
+    modality_data: dict[str, Path] = Field(
+        default_factory=dict,
+        description="Recorded signals of plugin modalities: {modality or signal name: folder of "
+        "<clip name>.<signal>.npy files} (omg data build --modality-data NAME=DIR).",
+    )
     val_fraction: float = Field(0.1, ge=0.0, lt=1.0, description="Expected share of clips in the val split.")
     seed: int = Field(0, description="Seed of the train/val split hash.")
     robot: str | None = Field(None, description="G1 MJCF for forward kinematics (default: the shipped model).")

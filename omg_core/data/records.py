@@ -66,6 +66,7 @@ class SourceClip:
         audio: reference to the audio file, if any.
         audio_features: (T, 35) float32 precomputed features and audio_mask (T,) bool, if the source has them.
         human: (T, 66) float32 world-frame human reference joints and human_mask (T,) bool, if any.
+        signals: recorded signals of plugin modalities (:mod:`omg_core.plugins.signals`), by signal name.
         files: every file whose content defines this clip (hashed for the cache and the manifest).
         sidecars: where the optional modalities came from (JSON-ready).
         meta: source-specific extras (JSON-ready).
@@ -85,6 +86,7 @@ class SourceClip:
     audio_mask: np.ndarray | None = None
     human: np.ndarray | None = None
     human_mask: np.ndarray | None = None
+    signals: dict[str, Any] = field(default_factory=dict)  # plugin signals: name -> data.signals.StoredSignal
     files: tuple[Path, ...] = ()
     sidecars: dict[str, Any] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)

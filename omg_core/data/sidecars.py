@@ -9,7 +9,8 @@ t = 0)::
       "text": [{"start": 0.0, "end": 3.2, "captions": ["a karate front kick"]}],
       "audio": {"path": "song.ogg", "offset_s": 12.5, "sample_rate": 22050,
                 "features": "clip.audio.npy", "phrase_cuts": [4.0, 8.0]},
-      "human_ref": {"path": "clip.human.npy", "fps": 60.0, "offset_s": 0.0}
+      "human_ref": {"path": "clip.human.npy", "fps": 60.0, "offset_s": 0.0},
+      "signals": {"imu": {"path": "clip.imu.npy", "fps": 100.0, "offset_s": 0.0}}
     }
 
 - ``group``: the clip whose train/val split this clip shares (a clip name
@@ -24,6 +25,11 @@ t = 0)::
   positions at ``fps`` (default: the motion file's own rate), human time
   ``offset_s`` at motion frame 0.
 
+- ``signals``: recorded signals of plugin modalities by signal name
+  (:mod:`omg_core.plugins.signals`): a float ``.npy`` ``(T, channels)`` at
+  ``fps`` (default: the motion file's rate), signal time ``offset_s`` at motion
+  frame 0. Without an entry, ``<clip>.<signal>.npy`` next to the motion file is used.
+
 A sidecar that is malformed or names a missing file ("broken link") rejects
 its clip, with the reason in the build report.
 """
@@ -31,7 +37,7 @@ its clip, with the reason in the build report.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +56,7 @@ __all__ = [
     "CaptionEntry",
     "ClipSidecar",
     "LoadedSidecar",
+    "SignalRef",
     "file_sha256",
     "load_sidecar",
     "read_captions_file",
@@ -157,6 +164,16 @@ class _HumanRefSpec(BaseModel):
     offset_s: float = 0.0
 
 
+class SignalRef(BaseModel):
+    """A recorded signal of a plugin modality: ``"signals": {"imu": {"path": "clip.imu.npy", "fps": 100}}``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    path: str = Field(min_length=1, max_length=4096)
+    fps: float | None = Field(None, gt=0.0, le=100_000.0, description="Rate of the file (default: the motion file's).")
+    offset_s: float = Field(0.0, description="Signal time at motion frame 0.")
+
+
 class ClipSidecar(BaseModel):
     """The schema of ``<clip>.sidecar.json``."""
 
@@ -166,6 +183,7 @@ class ClipSidecar(BaseModel):
     text: list[_TextSpanSpec] = Field(default_factory=list)
     audio: _AudioSpec | None = None
     human_ref: _HumanRefSpec | None = None
+    signals: dict[str, SignalRef] = Field(default_factory=dict, max_length=256)
 
 
 def sidecar_path(motion_path: Path) -> Path:
@@ -207,6 +225,7 @@ class LoadedSidecar:
     audio_mask: np.ndarray | None = None
     human: np.ndarray | None = None
     human_mask: np.ndarray | None = None
+    signal_files: dict[str, Any] = field(default_factory=dict)  # name -> data.signals.SignalFile
     files: tuple[Path, ...] = ()
     description: dict[str, Any] | None = None
 
@@ -312,5 +331,12 @@ def load_sidecar(path: Path, *, num_frames: int, fps: float, motion_source_fps: 
                 column="human_ref",
             )
         loaded.human, loaded.human_mask = values.astype(np.float32), mask
+    if spec.signals:
+        from omg_core.data.signals import SignalFile
+
+        for name, ref in sorted(spec.signals.items()):
+            signal_path = _resolve(base, ref.path, f"signals.{name}.path", path)
+            files.append(signal_path)
+            loaded.signal_files[name] = SignalFile(signal_path, ref.fps, ref.offset_s)
     loaded.files = tuple(files)
     return loaded

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
-from omg_core.data.errors import SourceError
+from omg_core.data.errors import ClipRejected, SourceError
 from omg_core.data.options import BuildOptions, SourceFormat
 from omg_core.data.records import SourceClip, SourceItem
 from omg_core.data.sidecars import (
@@ -26,6 +26,7 @@ from omg_core.data.sidecars import (
     read_captions_file,
     sidecar_path,
 )
+from omg_core.data.signals import build_signals, find_signal_files, read_signal
 from omg_core.motion.io import DEFAULT_FPS, G1_MOVES_FPS, load_motion
 from omg_core.motion.validation import ValidationReport
 
@@ -129,9 +130,13 @@ class MotionFileSource:
             captions = read_captions_file(captions_path)
         self.captions = captions or {}
         self.captions_path = Path(captions_path).resolve() if captions_path is not None else None
+        self.signals, self.signal_folders = build_signals(options.modality_data)
 
     def _clip_name(self, path: Path) -> str:
         return path.relative_to(self._base).with_suffix("").as_posix()
+
+    def _signal_files(self, path: Path, sidecar_entries: dict[str, Any] | None) -> dict[str, Any]:
+        return find_signal_files(path, self._clip_name(path), self.signals, self.signal_folders, sidecar_entries)
 
     def _caption_entry(self, path: Path) -> CaptionEntry | None:
         return self.captions.get(self._clip_name(path)) or self.captions.get(path.stem)
@@ -144,8 +149,12 @@ class MotionFileSource:
             if sidecar.is_file():
                 files.append(sidecar)
                 files.extend(_sidecar_references(sidecar))
+            found = self._signal_files(path, None)
+            files.extend(where.path for name, where in sorted(found.items()) if where.path not in files)
             entry = self._caption_entry(path)
             extra: dict[str, Any] = {"format": self.format}
+            if self.signals:  # what a clip's stored signals become depends on the installed signal specs
+                extra["signals"] = {name: spec.describe() for name, spec in sorted(self.signals.items())}
             if entry is not None:
                 extra["captions"] = list(entry.captions)
                 extra["category"] = entry.category
@@ -194,6 +203,24 @@ class MotionFileSource:
             clip.human, clip.human_mask = loaded.human, loaded.human_mask
             clip.files = (path, *loaded.files)
             clip.sidecars = {"path": str(sidecar), **(loaded.description or {})}
+            unknown = sorted(set(loaded.signal_files) - set(self.signals))
+            if unknown:
+                raise ClipRejected(
+                    "sidecar",
+                    f"{sidecar}: field signals.{unknown[0]}: no installed modality stores a signal {unknown[0]!r} "
+                    f"(installed signals: {', '.join(sorted(self.signals)) or 'none'}; see omg plugins list)",
+                    column=f"signals.{unknown[0]}",
+                )
+            signal_files = self._signal_files(path, loaded.signal_files)
+        else:
+            signal_files = self._signal_files(path, None)
+        for name, where in sorted(signal_files.items()):
+            clip.signals[name] = read_signal(
+                self.signals[name], where, num_frames=motion.num_frames, fps=motion.fps, motion_source_fps=native_fps
+            )
+            if where.path not in clip.files:
+                clip.files = (*clip.files, where.path)
+            clip.sidecars.setdefault("signals", {})[name] = {"path": str(where.path), "fps": where.fps or native_fps}
         return clip
 
     def identity(self, hasher: FileHasher) -> dict[str, Any]:
@@ -234,6 +261,7 @@ def _sidecar_references(sidecar: Path) -> list[Path]:
         names += [n for n in (spec.audio.path, spec.audio.features) if n is not None]
     if spec.human_ref is not None:
         names.append(spec.human_ref.path)
+    names += [ref.path for _, ref in sorted(spec.signals.items())]
     paths = [(sidecar.parent / n).resolve() for n in names]
     return [p for p in paths if p.is_file()]
 

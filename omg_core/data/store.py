@@ -14,6 +14,9 @@ Layout of ``DATASET/`` (format ``omg-dataset``, version :data:`FORMAT_VERSION`):
     shards/world-00000.npy   float32 (N, 125)  world features [p, rot6d, θ, FK links]: canonical-ready
     shards/audio-00000.npy   float32 (N, 35)   + audio_mask-00000.npy bool (N,)   [only if any clip has audio]
     shards/human-00000.npy   float32 (N, 66)   + human_mask-00000.npy bool (N,)   [only if any has human_ref]
+    shards/NAME-00000.npy    float32 (N, C)    + NAME_mask-00000.npy bool (N,)    a plugin's recorded signal NAME
+                             (:mod:`omg_core.plugins.signals`), only if any clip has it; the manifest's
+                             ``signals`` entry records its channels, so it reads without the plugin
 
 Clips are stored back to back in a shard (rows ``row .. row + frames``) and
 never straddle two. Shards are plain ``.npy`` files opened with
@@ -39,7 +42,7 @@ import os
 import shutil
 import uuid
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -202,6 +205,10 @@ class DatasetStore:
         self.clip_split = np.array([SPLITS.index(c["split"]) for c in clips], dtype=np.int64)
         self.num_shards = int(manifest.get("num_shards", 0))
         self.shard_kinds: tuple[str, ...] = tuple(manifest.get("shard_kinds", ("qpos", "world")))
+        # recorded plugin signals: name -> channels (the manifest's record; the values shard kind is the name)
+        self.signals: dict[str, int] = {
+            name: int(record["channels"]) for name, record in sorted(manifest.get("signals", {}).items())
+        }
         self._mapped: dict[tuple[str, int], np.ndarray] = {}
         self._normalizer: Normalizer | None = None
 
@@ -308,7 +315,7 @@ class DatasetStore:
         for shard in range(self.num_shards):
             found = set()
             for kind in self.shard_kinds:
-                dtype, channels = SHARD_KINDS[kind]
+                dtype, channels = self.kind_layout(kind)
                 try:
                     array = load_npy(self.root / shard_name(kind, shard), f"{kind} shard", mmap=True)
                 except OMGError as exc:
@@ -324,6 +331,10 @@ class DatasetStore:
                 raise DatasetError(f"{self.root}: the shards numbered {shard} disagree on their rows ({sorted(found)})")
             rows[shard] = found.pop() if found else 0
         return rows
+
+    def kind_layout(self, kind: str) -> tuple[str, int | None]:
+        """(dtype, channels or None for a per-frame flag) of shard kind ``kind``."""
+        return _kind_layout(kind, self.signals)
 
     def fingerprint(self) -> str:
         """What identifies this dataset's content: its manifest digest (SHA-256 of the manifest for older builds)."""
@@ -445,6 +456,14 @@ class DatasetStore:
                 "frames": int(sum(c["modalities"]["human_frames"] for c in self.clips)),
             },
         }
+        signals = {
+            name: {
+                "channels": channels,
+                "clips": sum(1 for c in self.clips if c["modalities"].get("signals", {}).get(name, 0) > 0),
+                "frames": int(sum(c["modalities"].get("signals", {}).get(name, 0) for c in self.clips)),
+            }
+            for name, channels in self.signals.items()
+        }
         report = self.manifest.get("report", {})
         return {
             "path": str(self.root),
@@ -461,6 +480,7 @@ class DatasetStore:
             "splits": splits,
             "sources": sources,
             "modalities": modalities,
+            "signals": signals,
             "rejected": report.get("num_rejected", 0),
             "rejection_counts": report.get("rejection_counts", {}),
             "dropped_segments": report.get("num_dropped_segments", 0),
@@ -468,6 +488,16 @@ class DatasetStore:
             "bytes": int(sum(r["size"] for r in self.manifest.get("files", {}).values())),
             "build_options": self.manifest.get("build_options"),
         }
+
+
+def _kind_layout(kind: str, signals: dict[str, int]) -> tuple[str, int | None]:
+    if kind in SHARD_KINDS:
+        return SHARD_KINDS[kind]
+    if kind in signals:
+        return "float32", signals[kind]
+    if kind.endswith("_mask") and kind[: -len("_mask")] in signals:
+        return "bool", None
+    raise DatasetError(f"shard kind {kind!r} is neither a core kind ({', '.join(SHARD_KINDS)}) nor a recorded signal")
 
 
 def _read_json(path: Path) -> Any:
@@ -515,7 +545,11 @@ def _verify_file(root: Path, name: str, record: dict[str, Any], *, mode: str) ->
 
 @dataclass
 class ClipArrays:
-    """What one clip stores; ``audio``/``human`` and their masks may be None (zeros, False on disk)."""
+    """What one clip stores; ``audio``/``human`` and their masks may be None (zeros, False on disk).
+
+    ``signals`` holds plugin signals as shard kind -> array (``NAME`` (T, C) float32, ``NAME_mask`` (T,) bool);
+    a kind a clip lacks is stored as zeros / False.
+    """
 
     qpos: np.ndarray  # (T, 36) float32
     world: np.ndarray  # (T, 125) float32
@@ -523,6 +557,13 @@ class ClipArrays:
     audio_mask: np.ndarray | None = None  # (T,) bool
     human: np.ndarray | None = None  # (T, 66) float32
     human_mask: np.ndarray | None = None  # (T,) bool
+    signals: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def kind(self, kind: str) -> np.ndarray | None:
+        """The array stored as shard kind ``kind`` (None: absent, stored as zeros)."""
+        if kind in self.signals:
+            return self.signals[kind]
+        return getattr(self, kind, None) if kind in SHARD_KINDS else None
 
 
 @dataclass
@@ -545,7 +586,11 @@ def _place(frames: Sequence[int], shard_frames: int) -> list[tuple[int, int]]:
 
 
 def _write_shards(
-    root: Path, clips: Sequence[StagedClip], placements: list[tuple[int, int]], kinds: tuple[str, ...]
+    root: Path,
+    clips: Sequence[StagedClip],
+    placements: list[tuple[int, int]],
+    kinds: tuple[str, ...],
+    signals: dict[str, int],
 ) -> int:
     num_shards = (placements[-1][0] + 1) if placements else 0
     (root / SHARDS_DIR).mkdir(parents=True, exist_ok=True)
@@ -554,7 +599,7 @@ def _write_shards(
         rows = sum(int(clips[i].meta["frames"]) for i in members)
         outputs: dict[str, tuple[Path, np.ndarray]] = {}
         for kind in kinds:
-            dtype, channels = SHARD_KINDS[kind]
+            dtype, channels = _kind_layout(kind, signals)
             final = root / shard_name(kind, shard)
             temp = final.with_name(f".{final.name}.{uuid.uuid4().hex}.tmp")
             shape = (rows, channels) if channels is not None else (rows,)
@@ -567,7 +612,7 @@ def _write_shards(
                 row, frames = placements[i][1], int(clips[i].meta["frames"])
                 arrays = clips[i].arrays()
                 for kind, (_, target) in outputs.items():
-                    value = getattr(arrays, kind)
+                    value = arrays.kind(kind)
                     if value is None:
                         target[row : row + frames] = 0  # absent modality: zeros, mask False
                     else:
@@ -630,8 +675,17 @@ def write_dataset(
         + (("audio", "audio_mask") if has_audio else ())
         + (("human", "human_mask") if has_human else ())
     )
+    manifest = dict(manifest)
+    declared = manifest.pop("signals", None) or {}
+    present = sorted({name for c in clips for name in c.meta["modalities"].get("signals", {})})
+    missing = [name for name in present if name not in declared]
+    if missing:
+        raise DatasetError(f"{out}: clips store signal(s) {missing} that the build does not describe")
+    signal_records = {name: declared[name] for name in present}
+    signal_channels = {name: int(record["channels"]) for name, record in signal_records.items()}
+    kinds += tuple(kind for name in present for kind in (name, f"{name}_mask"))
     placements = _place([int(c.meta["frames"]) for c in clips], shard_frames)
-    num_shards = _write_shards(work, clips, placements, kinds)
+    num_shards = _write_shards(work, clips, placements, kinds, signal_channels)
     metas = [{**c.meta, "shard": s, "row": r} for c, (s, r) in zip(clips, placements)]
 
     segments = np.asarray(segments, dtype=np.int64).reshape(-1, 4)  # (S, 4)
@@ -649,6 +703,7 @@ def write_dataset(
         **manifest,
         "num_shards": num_shards,
         "shard_kinds": list(kinds),
+        **({"signals": signal_records} if signal_records else {}),
         "report": {
             k: report_dict[k] for k in ("num_rejected", "rejection_counts", "num_issues", "num_dropped_segments")
         },
@@ -754,6 +809,7 @@ def subset_dataset(
         def load(kind: str) -> np.ndarray | None:
             return store.clip_array(kind, number) if kind in store.shard_kinds else None
 
+        signals = {kind: load(kind) for kind in store.shard_kinds if kind not in SHARD_KINDS}
         return ClipArrays(
             qpos=load("qpos"),
             world=load("world"),
@@ -761,6 +817,7 @@ def subset_dataset(
             audio_mask=load("audio_mask"),
             human=load("human"),
             human_mask=load("human_mask"),
+            signals={kind: value for kind, value in signals.items() if value is not None},
         )
 
     staged = [
@@ -772,7 +829,9 @@ def subset_dataset(
     parent = store.manifest
     options = parent.get("build_options", {})
     manifest = {
-        key: parent[key] for key in ("build_options", "sources", "robot", "fps", "window", "split") if key in parent
+        key: parent[key]
+        for key in ("build_options", "sources", "robot", "fps", "window", "split", "signals")
+        if key in parent
     }
     manifest["derived_from"] = {
         "path": str(store.root.resolve()),

@@ -27,7 +27,9 @@ Batch keys (the trainer's contract): ``history`` [B,10,125], ``future`` [B,60,12
 ``text_mask`` bool [B], ``audio`` [B,60,35] + ``audio_mask`` bool [B,60] (if
 the dataset has audio features anywhere), ``human_ref`` [B,60,66] canonicalized
 by the same anchor + ``human_ref_mask`` bool [B,60] (if it has human
-references anywhere), ``clip`` list[str], ``start`` int64 [B] (clip frame of
+references anywhere), every recorded plugin signal ``NAME`` the dataset stores
+(:mod:`omg_core.plugins.signals`) as ``NAME`` [B,60,C] float32 + ``NAME_mask`` bool [B,60] over the
+future frames, as stored, ``clip`` list[str], ``start`` int64 [B] (clip frame of
 the window's first history frame before clamping: ``s − L`` for future start
 ``s``, so it can precede the segment), ``source`` list[str].
 
@@ -55,6 +57,7 @@ from omg_core.data.store import SPLITS, DatasetStore, window_counts
 from omg_core.errors import ConfigError
 from omg_core.motion.features import FEATURE_DIM
 from omg_core.motion.normalizer import FeatureStatsAccumulator, Normalizer
+from omg_core.plugins.signals import mask_kind
 
 __all__ = [
     "WindowDataset",
@@ -356,6 +359,11 @@ class WindowDataset(Dataset):
             canonical = self._human(human, anchor, out=_empty((size, future, human.shape[-1]), torch.float32))
             batch["human_ref"] = canonical.mul_(mask[..., None])  # zeros where absent
             batch["human_ref_mask"] = mask
+        for name, channels in store.signals.items():  # plugin signals, as stored (the spec's from_signals maps them)
+            batch[name] = gather_rows(store, name, shard, future_row, future, _empty((size, future, channels), torch.float32))
+            batch[mask_kind(name)] = gather_rows(
+                store, mask_kind(name), shard, future_row, future, _empty((size, future), torch.bool)
+            )
         batch["clip"] = [store.clip_ids[c] for c in clip.tolist()]
         batch["start"] = torch.from_numpy(start.astype(np.int64))
         batch["source"] = [store.source_names[s] for s in store.clip_source[clip].tolist()]

@@ -16,9 +16,12 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
+from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
+
+from omg_core.eval.columns import PHYSICAL_COLUMNS, Column
+from omg_core.eval.tasks import ROLLOUT_TASK, eval_task_names, get_eval_task
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -28,6 +31,7 @@ if TYPE_CHECKING:
 __all__ = [
     "MULTI_DRAW_COLUMNS",
     "PLOT_NAME",
+    "ROLLOUT_COLUMNS",
     "TASK_COLUMNS",
     "Column",
     "columns_payload",
@@ -40,119 +44,37 @@ __all__ = [
 PLOT_NAME = "eval.png"
 
 
-@dataclass(frozen=True)
-class Column:
-    """One column of a task's table."""
-
-    key: str  # key in EvalResult.metrics / .reference
-    label: str
-    better: Literal["lower", "higher", "one"]  # "one": closest to 1 is best (a ratio to the real motion)
-    percent: bool = False
-    unit: str = ""
-
-    def display(self, value: float | None) -> str:
-        if value is None or not math.isfinite(value):
-            return "–"
-        if self.percent:
-            return f"{100.0 * value:.2f}"
-        magnitude = abs(value)
-        if magnitude >= 100:
-            return f"{value:.1f}"
-        if magnitude >= 1:
-            return f"{value:.2f}"
-        return f"{value:.4f}"
-
-    def header(self, ascii_only: bool = False) -> str:
-        """``"E_acc ↓ (mm/frame^2)"``; ``ascii_only`` spells the arrow out (for fonts without it)."""
-        unit = "%" if self.percent else self.unit
-        words = {"lower": "(lower is better)", "higher": "(higher is better)", "one": "(1 is best)"}
-        arrow = words[self.better] if ascii_only else {"lower": "↓", "higher": "↑", "one": "→1"}[self.better]
-        return f"{self.label} {arrow}" + (f" ({unit})" if unit else "")
-
-
-_PHYSICAL = [
-    Column("c_slide", "C-Slide", "lower", unit="m/s"),
-    Column("jerk", "Jerk", "lower", unit="m/s^3"),
-    Column("jerk_ratio", "Jerk / real", "one"),
+ROLLOUT_COLUMNS: list[Column] = [
+    Column("finite_rate", "Finite", "higher", percent=True),
+    Column("upright_rate", "Upright", "higher", percent=True),
+    Column("min_pelvis_height_m", "Min pelvis height", "higher", unit="m"),
+    Column("max_pelvis_height_m", "Max pelvis height", "lower", unit="m"),
+    Column("max_torso_tilt_deg", "Max torso tilt", "lower", unit="deg"),
+    *PHYSICAL_COLUMNS,
+    Column("target_j_limit_rate", "J-Limit (kinematic)", "lower", percent=True),
+    Column("fall_rate", "Fall (tracker)", "lower", percent=True),
 ]
-_GROUND_TRUTH = [
-    Column("mpjpe_mm", "GT MPJPE", "lower", unit="mm"),
-    Column("g_mpjpe_mm", "GT g-MPJPE", "lower", unit="mm"),
-]
-_FAILURES = [
-    Column("fall_rate", "Fall", "lower", percent=True),
-    Column("j_limit_rate", "J-Limit", "lower", percent=True),
-]
+"""The rollout task's columns (ours: see :mod:`omg_core.eval.rollout`)."""
 
 
-def _tracker(prefix: str = "") -> list[Column]:
-    return [
-        Column("track_mpjpe_mm", f"{prefix}MPJPE", "lower", unit="mm"),
-        Column("track_g_mpjpe_mm", f"{prefix}g-MPJPE", "lower", unit="mm"),
-        Column("track_e_vel_mm", f"{prefix}E_vel", "lower", unit="mm/frame"),
-        Column("track_e_acc_mm", f"{prefix}E_acc", "lower", unit="mm/frame^2"),
-    ]
+class _TaskColumns(Mapping[str, list[Column]]):
+    """``{task: columns}`` of every task ``omg eval`` knows: the registered tasks' own lists, and rollout's."""
+
+    def __getitem__(self, task: str) -> list[Column]:
+        if task == ROLLOUT_TASK:
+            return list(ROLLOUT_COLUMNS)
+        return list(get_eval_task(task).columns)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(eval_task_names())
+
+    def __len__(self) -> int:
+        return len(eval_task_names())
 
 
-TASK_COLUMNS: dict[str, list[Column]] = {
-    "text": [
-        Column("fid", "FID", "lower"),
-        Column("matching", "Matching", "lower"),
-        Column("r1", "R@1", "higher", percent=True),
-        Column("r2", "R@2", "higher", percent=True),
-        Column("r3", "R@3", "higher", percent=True),
-        Column("diversity", "Diversity", "higher"),
-        *_GROUND_TRUTH,
-        *_PHYSICAL,
-        *_tracker(),
-        *_FAILURES,
-    ],
-    "audio": [
-        Column("beat_align", "BeatAlign", "higher"),
-        Column("fid_k", "FID_k", "lower"),
-        Column("fid_g", "FID_g", "lower"),
-        Column("pfc", "PFC", "lower"),
-        *_GROUND_TRUTH,
-        *_PHYSICAL,
-        *_tracker(),
-        *_FAILURES,
-    ],
-    "human_ref": [
-        Column("mpjpe_mm", "MPJPE", "lower", unit="mm"),
-        Column("g_mpjpe_mm", "g-MPJPE", "lower", unit="mm"),
-        Column("ee_error_mm", "EE Error", "lower", unit="mm"),
-        Column("e_vel_mm", "E_vel", "lower", unit="mm/frame"),
-        Column("e_acc_mm", "E_acc", "lower", unit="mm/frame^2"),
-        *_PHYSICAL,
-        *_tracker("Target "),
-        *_FAILURES,
-    ],
-    "pico": [
-        Column("mpjpe_mm", "MPJPE", "lower", unit="mm"),
-        Column("g_mpjpe_mm", "g-MPJPE", "lower", unit="mm"),
-        Column("e_vel_mm", "E_vel", "lower", unit="mm/frame"),
-        Column("e_acc_mm", "E_acc", "lower", unit="mm/frame^2"),
-        Column("kp_error_mm", "KP Error", "lower", unit="mm"),
-        Column("ee_error_mm", "EE Error", "lower", unit="mm"),
-        *_PHYSICAL,
-        *_tracker("Target "),
-        *_FAILURES,
-    ],
-    "rollout": [
-        Column("finite_rate", "Finite", "higher", percent=True),
-        Column("upright_rate", "Upright", "higher", percent=True),
-        Column("min_pelvis_height_m", "Min pelvis height", "higher", unit="m"),
-        Column("max_pelvis_height_m", "Max pelvis height", "lower", unit="m"),
-        Column("max_torso_tilt_deg", "Max torso tilt", "lower", unit="deg"),
-        *_PHYSICAL,
-        Column("target_j_limit_rate", "J-Limit (kinematic)", "lower", percent=True),
-        Column("fall_rate", "Fall (tracker)", "lower", percent=True),
-    ],
-}
-"""The columns of each task's table, in the paper's order (Pico adds the keypoint and EE errors; text and audio
-add the ground-truth reconstruction errors; rollout is ours: see :mod:`omg_core.eval.rollout`)."""
-
-TEXT_EVALUATOR_COLUMNS = ("fid", "matching", "r1", "r2", "r3", "diversity")
+TASK_COLUMNS: Mapping[str, list[Column]] = _TaskColumns()
+"""The columns of each task's table, in the paper's order: each registered task's
+:attr:`~omg_core.eval.tasks.EvalTask.columns` (its own, then the shared ones), and rollout's."""
 
 MULTI_DRAW_COLUMNS: list[Column] = [
     Column("draws_mpjpe_mm", "GT MPJPE, all K draws", "lower", unit="mm"),
@@ -175,19 +97,16 @@ def _draw_columns(result: EvalResult) -> list[Column]:
 
 
 def _skipped_columns(result: EvalResult) -> set[str]:
-    """Columns the run did not compute on purpose (the text task without an evaluator)."""
-    text = result.details.get("text")
-    if result.task == "text" and isinstance(text, dict) and "skipped" in text:
-        return set(TEXT_EVALUATOR_COLUMNS)
-    return set()
+    """Columns the run did not compute on purpose (e.g. the text task without an evaluator)."""
+    if result.task == ROLLOUT_TASK:
+        return set()
+    return set(get_eval_task(result.task).skipped_columns(result.details))
 
 
 def _notes(result: EvalResult) -> list[str]:
-    notes = []
-    text = result.details.get("text")
-    if result.task == "text" and isinstance(text, dict) and "skipped" in text:
-        notes.append(text["skipped"])
-    return notes
+    if result.task == ROLLOUT_TASK:
+        return []
+    return list(get_eval_task(result.task).notes(result.details))
 
 
 def _baseline_value(result: EvalResult, key: str) -> float | None:

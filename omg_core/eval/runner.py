@@ -1,22 +1,26 @@
 """``omg eval``: sample validation windows, generate (or load) motions, and compute the paper's table.
 
-One run evaluates one task (paper app/exp_details, "Evaluation Protocols"),
-or, with ``task="rollout"``, long-horizon stability (:mod:`omg_core.eval.rollout`):
+One run evaluates one task: a task a plugin registered through the
+``omg_register_eval_tasks`` hook (:mod:`omg_core.eval.tasks`; the built-in
+modalities register the paper's app/exp_details "Evaluation Protocols" tasks
+the same way), or, with ``task="rollout"``, long-horizon stability
+(:mod:`omg_core.eval.rollout`):
 
 1. **Samples.** ``num_samples`` windows (history + future, 10 + 60 frames at
-   30 FPS) of the dataset's ``split`` that carry the task's condition, drawn
-   without replacement from a permutation seeded by ``seed`` (defaults: the
-   paper's 1024 for text, 512 otherwise). Their identity — clip, start frame,
-   caption — is the *manifest*, saved with the results.
+   30 FPS) of the dataset's ``split`` that carry the task's condition
+   (:meth:`EvalTask.eligible <omg_core.eval.tasks.EvalTask.eligible>`), drawn
+   without replacement from a permutation seeded by ``seed`` (default: the
+   task's ``num_samples``, the paper's counts for the built-ins). Their identity —
+   clip, start frame, caption — is the *manifest*, saved with the results.
 2. **Motions.** The model continues each window's 10-frame history for the
    window's future length with :meth:`omg_core.runtime.OMG.generate`, seeded
-   ``seed + i`` for sample i, conditioned on the window's caption (text), its
-   35-D audio features (audio), its world-frame human joints (human_ref), or
-   G1-proxy Pico devices of its ground-truth future (pico, see
-   :data:`PICO_PROXY_DEVICES`). The rollout task continues it for
+   ``seed + i`` for sample i, conditioned on what the task takes from the window
+   (:meth:`EvalTask.inputs <omg_core.eval.tasks.EvalTask.inputs>`: by default the
+   modality's stored signals). The rollout task continues it for
    ``rollout_seconds`` (30 s) with the pipeline's replanning (a new 2 s plan
-   every ``execute_seconds``), conditioned on the window's caption when the
-   model has a text modality. Or, with ``motions_dir``, the motions are read
+   every ``execute_seconds``), conditioned on what the registered tasks of the
+   model's modalities offer for a rollout (e.g. the window's caption). Or, with
+   ``motions_dir``, the motions are read
    from a folder of ``MOTION.npz`` files named by a manifest (a baseline's
    output), and evaluated by exactly the same code. With ``baseline`` (default
    ``repeat-last``: the window's last history frame held for the whole
@@ -26,13 +30,14 @@ or, with ``task="rollout"``, long-horizon stability (:mod:`omg_core.eval.rollout
    (:class:`omg_core.sim.Executor`, PD by default) — the paper's
    tracker-executed metrics compare the executed motion with the generated
    target; Fall and J-Limit are measured on the executed motion.
-4. **Metrics.** The task's columns of the paper's table (see
-   :data:`omg_core.eval.report.TASK_COLUMNS`), and the same columns for the
+4. **Metrics.** The task's columns (see
+   :data:`omg_core.eval.report.TASK_COLUMNS`): its own metrics
+   (:meth:`EvalTask.metrics <omg_core.eval.tasks.EvalTask.metrics>`) and the shared ones, and the same columns for the
    ground-truth windows where they are defined (the "real" reference row).
    Every task also compares the motions with the window's real future over
    the whole horizon (``mpjpe_mm``, ``g_mpjpe_mm``, ``ee_error_mm``,
-   ``e_vel_mm``, ``e_acc_mm`` on FK bodies: "GT MPJPE" / "GT g-MPJPE" in the
-   text and audio tables) and reports ``jerk_ratio`` (jerk / the real
+   ``e_vel_mm``, ``e_acc_mm`` on FK bodies: "GT MPJPE" / "GT g-MPJPE" in most
+   tables) and reports ``jerk_ratio`` (jerk / the real
    windows' jerk). With ``samples_per_window`` K > 1 the model draws K motions
    per window (draw k of sample i seeded ``seed + i + k·N``) and the table adds
    best-of-K, mean-of-K and pooled MPJPE and the draws' spread (APD,
@@ -59,21 +64,18 @@ from omg_core._version import __version__
 from omg_core.diffusion.samplers import parse_sampler
 from omg_core.errors import ConfigError, MotionFormatError
 from omg_core.eval import metrics as shared
-from omg_core.eval.proxy_devices import G1_PROXY_DEVICE_FRAMES, proxy_device_poses
 from omg_core.eval.rollout import UprightCriteria, rollout_metrics
+from omg_core.eval.tasks import ROLLOUT_TASK, TaskContext, get_eval_task
+from omg_core.plugins import list_eval_tasks
 
 __all__ = [
     "BASELINES",
-    "DEFAULT_NUM_SAMPLES",
     "MANIFEST_NAME",
-    "PAPER_NUM_SAMPLES",
-    "PICO_PROXY_DEVICES",
-    "TASKS",
+    "ROLLOUT_NUM_SAMPLES",
     "EvalConfig",
     "EvalResult",
     "EvalSample",
     "load_motions_dir",
-    "pico_proxy_keypoints",
     "read_motions_manifest",
     "repeat_last_baseline",
     "run_eval",
@@ -82,18 +84,10 @@ __all__ = [
     "write_manifest_only",
 ]
 
-Task = Literal["text", "audio", "human_ref", "pico", "rollout"]
-TASKS: tuple[str, ...] = ("text", "audio", "human_ref", "pico", "rollout")
-PAPER_NUM_SAMPLES: dict[str, int] = {"text": 1024, "audio": 512, "human_ref": 512, "pico": 512}
-DEFAULT_NUM_SAMPLES: dict[str, int] = {**PAPER_NUM_SAMPLES, "rollout": 16}  # rollout: ours, 30 s each
+ROLLOUT_NUM_SAMPLES = 16  # rollout: ours, 30 s each; window tasks: their EvalTask.num_samples (the paper's)
 MANIFEST_NAME = "manifest.json"
 RESULTS_NAME = "results.json"
 MOTIONS_DIR = "motions"
-
-PICO_PROXY_DEVICES = G1_PROXY_DEVICE_FRAMES
-"""Where the Pico headset and controllers sit on the G1 (link, offset in its frame, m): defined once in
-:mod:`omg_core.eval.proxy_devices` (``docs/modalities/pico.md``, G1 proxy devices), used both for the pico task's
-inputs and its keypoint error."""
 
 Baseline = Literal["none", "repeat-last"]
 BASELINES: tuple[str, ...] = ("none", "repeat-last")
@@ -112,7 +106,7 @@ class EvalConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    task: Task
+    task: str = Field(description="a registered eval task (omg_core.eval.tasks) or 'rollout'")
     num_samples: int | None = Field(None, ge=2, description="windows to evaluate (None: the paper's count)")
     seed: int = Field(0, description="seeds the window sample and, as seed + i, the generation of sample i")
     split: Literal["val", "train", "all"] = "val"
@@ -163,6 +157,13 @@ class EvalConfig(BaseModel):
         "by the same tracker)",
     )
 
+    @field_validator("task")
+    @classmethod
+    def _check_task(cls, value: str) -> str:
+        if value != ROLLOUT_TASK:
+            get_eval_task(value)  # unknown names: ConfigError listing the registered tasks
+        return value
+
     @field_validator("sampler")
     @classmethod
     def _check_sampler(cls, value: str | None) -> str | None:
@@ -175,7 +176,9 @@ class EvalConfig(BaseModel):
 
     @property
     def samples_wanted(self) -> int:
-        return self.num_samples if self.num_samples is not None else DEFAULT_NUM_SAMPLES[self.task]
+        if self.num_samples is not None:
+            return self.num_samples
+        return ROLLOUT_NUM_SAMPLES if self.task == ROLLOUT_TASK else get_eval_task(self.task).num_samples
 
     def frames(self, fps: float, horizon: int) -> int:
         """Frames per evaluated motion: the window's future, or the rollout's length."""
@@ -264,19 +267,10 @@ def _clean(value: float) -> float | None:
 
 
 def _eligible(task: str, batch: Mapping[str, Any]) -> np.ndarray:
-    """(B,) bool: windows that carry the task's condition over the whole future."""
-    size = len(batch["clip"])
-    if task == "text":
-        return batch["text_mask"].numpy().astype(bool)
-    if task == "audio":
-        if "audio_mask" not in batch:
-            return np.zeros(size, dtype=bool)
-        return batch["audio_mask"].numpy().all(axis=1)
-    if task == "human_ref":
-        if "human_ref_mask" not in batch:
-            return np.zeros(size, dtype=bool)
-        return batch["human_ref_mask"].numpy().all(axis=1)
-    return np.ones(size, dtype=bool)  # pico: inputs come from the motion itself
+    """(B,) bool: windows that carry the task's condition (the task's :meth:`~omg_core.eval.tasks.EvalTask.eligible`)."""
+    if task == ROLLOUT_TASK:
+        return np.ones(len(batch["clip"]), dtype=bool)
+    return np.asarray(get_eval_task(task).eligible(batch), dtype=bool)
 
 
 def select_samples(dataset: Any, task: str, count: int, seed: int, chunk: int = 256) -> list[EvalSample]:
@@ -312,13 +306,7 @@ def select_samples(dataset: Any, task: str, count: int, seed: int, chunk: int = 
 
 
 def _condition_name(task: str) -> str:
-    return {
-        "text": "a caption",
-        "audio": "audio features over the whole future",
-        "human_ref": "a human reference over the whole future",
-        "pico": "any window",
-        "rollout": "any window",
-    }[task]
+    return "any window" if task == ROLLOUT_TASK else get_eval_task(task).condition
 
 
 def _window_lookup(dataset: Any) -> dict[tuple[str, int], int]:
@@ -436,28 +424,13 @@ def write_json_atomic(path: Path, payload: Any) -> None:
 # ----------------------------------------------------------------------------- inputs
 
 
-def pico_proxy_keypoints(qpos: np.ndarray, g1: Any) -> np.ndarray:
-    """G1-proxy Pico devices ``(T, 3, 7)`` [x, y, z, qw, qx, qy, qz] (head, left, right hand) of qpos ``(T, 36)``."""
-    return proxy_device_poses(qpos, g1)
-
-
-def _condition_inputs(task: str, dataset: Any, sample: EvalSample, future_qpos: np.ndarray, g1: Any) -> dict[str, Any]:
-    """The ``generate`` keyword inputs of one sample (raw formats of the built-in plugins)."""
-    store = dataset.store
-    first = sample.start + store.history
-    horizon = store.future
-    fps = store.fps
-    if task == "text":
-        return {"text": sample.text}
-    if task == "rollout":
-        return {"text": sample.text} if sample.text else {}  # only asked for when the model has text
-    if task == "audio":
-        features = np.asarray(store.clip_array("audio", sample.clip)[first : first + horizon], dtype=np.float32)
-        return {"audio": features}  # (H, 35) precomputed features
-    if task == "human_ref":
-        joints = np.asarray(store.clip_array("human", sample.clip)[first : first + horizon], dtype=np.float64)
-        return {"human_ref": {"joints": joints.reshape(horizon, -1, 3), "fps": fps}}  # (H, 66) -> (H, 22, 3)
-    return {"pico": {"keypoints": pico_proxy_keypoints(future_qpos, g1), "fps": fps}}
+def _rollout_inputs(pipe: Any, sample: EvalSample, context: TaskContext) -> dict[str, Any]:
+    """A rollout follows what the window carries for every task of a modality the model has (e.g. its caption)."""
+    inputs: dict[str, Any] = {}
+    for task in list_eval_tasks().values():
+        if task.modality in pipe.modalities:
+            inputs.update(task.rollout_inputs(sample, context))
+    return inputs
 
 
 # ----------------------------------------------------------------------------- execution
@@ -550,6 +523,12 @@ class _RowContext:
     report: Callable[[str, int, int], None]
     simulate_s: float = 0.0
 
+    def context(self, dataset: Any, options: Mapping[str, Any]) -> TaskContext:
+        return TaskContext(
+            dataset=dataset, samples=self.samples, truth=self.truth, g1=self.g1, fps=self.fps, config=self.config,
+            options=options,
+        )
+
     def execute(self, qpos: np.ndarray, stage: str) -> _Executed:
         self.report(stage, 0, len(qpos))
         run = _execute(qpos, self.fps, self.g1, self.config)
@@ -563,10 +542,10 @@ def _window_rows(
     generated: np.ndarray,
     baseline: np.ndarray | None,
     dataset: Any,
-    evaluator: Any,
+    options: Mapping[str, Any],
     draws: np.ndarray | None = None,
 ) -> tuple[dict[str, float | None], dict[str, float | None] | None, dict[str, float | None], dict[str, Any]]:
-    """The model's, the baseline's and the real windows' columns of a window task (text, audio, human_ref, pico).
+    """The model's, the baseline's and the real windows' columns of a window task (shared ones + the task's own).
 
     draws: the model's K > 1 draws per window ``(N, K, H, 36)`` (the first is ``generated``), or None.
     """
@@ -580,15 +559,10 @@ def _window_rows(
         reference.update(_tracking(g1, run_truth, fps))
         details["real_fallen"] = run_truth.fallen.tolist()
 
-    text_inputs = None
-    if config.task == "text":
-        if evaluator is None:
-            details["text"] = {"skipped": TEXT_SKIPPED_NOTE}
-        else:
-            captions = [sample.text for sample in rows.samples]
-            text_inputs = (evaluator.encode_text(captions), evaluator.encode_motion(truth, g1=g1))
-            details["text"] = {}
-    music = _music_beats(dataset, rows.samples, config) if config.task == "audio" else None
+    task = get_eval_task(config.task)
+    context = rows.context(dataset, options)
+    state = task.prepare(context)
+    reference.update(task.reference_metrics(context, state))
 
     truth_bodies = _bodies(g1, truth) if draws is not None else None
 
@@ -605,20 +579,10 @@ def _window_rows(
             bodies = _bodies(g1, motion_draws.reshape((-1,) + motion_draws.shape[2:]))  # (N*K, H, 30, 3)
             bodies = bodies.reshape(motion_draws.shape[:2] + bodies.shape[1:])  # (N, K, H, 30, 3)
             values.update({k: _clean(v) for k, v in shared.multi_draw_metrics(bodies, truth_bodies).items()})
-        if config.task == "pico":
-            devices = np.stack([pico_proxy_keypoints(q, g1)[..., :3] for q in motions])  # (N, H, 3, 3)
-            devices_true = np.stack([pico_proxy_keypoints(q, g1)[..., :3] for q in truth])
-            values["kp_error_mm"] = _clean(shared.g_mpjpe(devices, devices_true))
-        if text_inputs is not None:
-            text_values, text_reference, text_details = _text_columns(evaluator, motions, *text_inputs, rows, config)
-            values.update(text_values)
-            reference.update(text_reference)
-            details["text"] = text_details
-        if music is not None:
-            audio_values, audio_reference, audio_details = _audio_columns(motions, truth, music, config, g1, fps)
-            values.update(audio_values)
-            reference.update(audio_reference)
-            details["audio"] = audio_details
+        own = task.metrics(motions, context, state)
+        values.update({key: None if value is None else _clean(value) for key, value in own.values.items()})
+        reference.update({key: None if value is None else _clean(value) for key, value in own.reference.items()})
+        details.update(own.details)
         return values
 
     metrics = row(generated, "model", draws)
@@ -630,12 +594,6 @@ def _window_rows(
     if draws is not None:
         details["samples_per_window"] = int(draws.shape[1])
     return metrics, baseline_metrics, reference, details
-
-
-TEXT_SKIPPED_NOTE = (
-    "no text-motion evaluator given (--evaluator DIR): FID, Matching, R@1/2/3 and Diversity are skipped; "
-    "train one with `omg eval train-evaluator --data DATASET --text-encoder ID --out DIR`"
-)
 
 
 def _real_continuations(dataset: Any, samples: Sequence[EvalSample], frames: int) -> list[np.ndarray]:
@@ -816,9 +774,7 @@ def run_eval(
     fps, history, horizon = store.fps, store.history, store.future
     frames = config.frames(fps, horizon)
 
-    text_evaluator = None
-    if config.task == "text" and evaluator is not None:
-        text_evaluator = _load_evaluator(evaluator, device)
+    options: dict[str, Any] = {"evaluator": evaluator, "device": device}  # what tasks may use (e.g. text's)
 
     # 1. samples and their ground truth
     if motions_dir is not None:
@@ -844,10 +800,8 @@ def run_eval(
                 )
             )
         windows = dataset.get_batch([s.window for s in samples])
-        if config.task == "text":
-            missing = [s.index for s in samples if not s.text]
-            if missing:
-                raise ConfigError(f"{Path(motions_dir) / MANIFEST_NAME}: samples {missing[:5]} have no 'text'")
+        if config.task != ROLLOUT_TASK:
+            get_eval_task(config.task).check_samples(samples, where=str(Path(motions_dir) / MANIFEST_NAME))
     else:
         samples = select_samples(dataset, config.task, config.samples_wanted, config.seed)
         windows = dataset.get_batch([s.window for s in samples])
@@ -860,7 +814,9 @@ def run_eval(
     # 2. motions: the model's (or the folder's) and the baseline's
     draws = None
     if motions_dir is None:
-        every_draw = _generate(model, config, dataset, samples, truth_all, g1, device, report, timings, frames)
+        every_draw = _generate(
+            model, config, dataset, samples, truth_all, g1, device, report, timings, frames, options
+        )
         generated = every_draw[0]  # (N, frames, 36) the first draw: the main columns and the written motions
         draws = np.swapaxes(every_draw, 0, 1) if config.samples_per_window > 1 else None  # (N, K, frames, 36)
     if out_dir is not None and motions_dir is None:
@@ -876,9 +832,7 @@ def run_eval(
         real = _real_continuations(dataset, samples, frames)
         metrics, baseline_metrics, reference, details = _rollout_rows(rows, generated, baseline, real)
     else:
-        metrics, baseline_metrics, reference, details = _window_rows(
-            rows, generated, baseline, dataset, text_evaluator, draws
-        )
+        metrics, baseline_metrics, reference, details = _window_rows(rows, generated, baseline, dataset, options, draws)
     details = {"num_samples": len(samples), "fps": fps, "horizon": horizon, "frames": frames, **details}
     if config.pairing == "shuffled" and motions_dir is None:
         pairing = shuffled_pairing(len(samples), config.seed)
@@ -944,6 +898,7 @@ def _generate(
     report: Callable[[str, int, int], None],
     timings: dict[str, float],
     frames: int,
+    options: Mapping[str, Any],
 ) -> np.ndarray:
     """The model's motions ``(K, N, frames, 36)``, K = ``samples_per_window`` (draw k of sample i is seeded
     ``seed + i + k·N``); a rollout that went non-finite is NaN after its last plan."""
@@ -959,19 +914,25 @@ def _generate(
             f"the model plans from {pipe.history_len} history frames at {pipe.fps:g} FPS, the dataset's windows have "
             f"{history} at {fps:g} FPS"
         )
-    rollout = config.task == "rollout"
-    if not rollout and config.task not in pipe.modalities:
-        raise ConfigError(f"task {config.task!r}: the model has no {config.task!r} modality (it has: {pipe.modalities})")
-    conditioned = not rollout or "text" in pipe.modalities  # a rollout follows the caption when it can
+    rollout = config.task == ROLLOUT_TASK
+    task = None if rollout else get_eval_task(config.task)
+    if task is not None and task.modality not in pipe.modalities:
+        raise ConfigError(
+            f"task {config.task!r}: the model has no {task.modality!r} modality (it has: {pipe.modalities})"
+        )
+    context = TaskContext(
+        dataset=dataset, samples=samples, truth=truth_all[:, history:], g1=g1, fps=fps, config=config, options=options
+    )
     num_draws, count = config.samples_per_window, len(samples)
     source = shuffled_pairing(count, config.seed) if config.pairing == "shuffled" else np.arange(count)
     generated = np.full((num_draws, count, frames, 36), np.nan, dtype=np.float64)
     begin = time.perf_counter()
     for position, sample in enumerate(samples):
         other = int(source[position])  # the window whose condition this one is generated from
-        inputs = (
-            _condition_inputs(config.task, dataset, samples[other], truth_all[other, history:], g1) if conditioned else {}
-        )
+        if task is None:
+            inputs = _rollout_inputs(pipe, samples[other], context)
+        else:
+            inputs = task.inputs(samples[other], context, truth_all[other, history:])
         for draw in range(num_draws):
             report("generate", position * num_draws + draw, count * num_draws)
             motion = pipe.generate(
@@ -1007,96 +968,3 @@ def shuffled_pairing(count: int, seed: int) -> np.ndarray:
     out = np.empty(count, dtype=np.int64)
     out[order] = np.roll(order, -1)  # each window in the cycle takes the next one's condition
     return out
-
-
-def _text_columns(
-    evaluator: Any,
-    motions: np.ndarray,
-    text_emb: np.ndarray,
-    real_emb: np.ndarray,
-    rows: _RowContext,
-    config: EvalConfig,
-) -> tuple[dict[str, float | None], dict[str, float | None], dict[str, Any]]:
-    from omg_core.eval.text_metrics import text_metrics
-
-    result = text_metrics(
-        evaluator.encode_motion(motions, g1=rows.g1),
-        text_emb,
-        real_emb,
-        groups=[sample.source for sample in rows.samples],
-        batch_size=config.r_precision_batch,
-        diversity_pairs=config.diversity_pairs,
-        seed=config.seed,
-    )
-    metrics = {
-        "fid": _clean(result.fid),
-        "matching": _clean(result.matching),
-        "r1": _clean(result.r_precision[1]),
-        "r2": _clean(result.r_precision[2]),
-        "r3": _clean(result.r_precision[3]),
-        "diversity": _clean(result.diversity),
-    }
-    reference = {
-        "matching": _clean(result.real_matching),
-        "r1": _clean(result.real_r_precision.get(1, float("nan"))),
-        "r2": _clean(result.real_r_precision.get(2, float("nan"))),
-        "r3": _clean(result.real_r_precision.get(3, float("nan"))),
-        "diversity": _clean(result.real_diversity),
-    }
-    details = {
-        "r_precision_batch": result.r_precision_batch,
-        "diversity_pairs": result.diversity_pairs,
-        "evaluator": getattr(evaluator, "metadata", {}),
-        "evaluator_text_encoder": evaluator.config.text_encoder,
-    }
-    return metrics, reference, details
-
-
-def _music_beats(dataset: Any, samples: Sequence[EvalSample], config: EvalConfig) -> list[np.ndarray]:
-    """Each window's music beats (s from the window's first future frame), tracked over its clip's whole audio."""
-    from omg_core.eval.audio_metrics import music_beats
-
-    store = dataset.store
-    fps, history, horizon = store.fps, store.history, store.future
-    clip_beats: dict[str, np.ndarray] = {}
-    music = []
-    for sample in samples:
-        # Beats are tracked over the clip's whole audio (a steadier tempo than 2 s give), then cut to the window.
-        if sample.clip not in clip_beats:
-            features = np.asarray(store.clip_array("audio", sample.clip), dtype=np.float64)
-            mask = np.asarray(store.clip_array("audio_mask", sample.clip), dtype=bool)
-            valid = np.flatnonzero(mask)
-            first, last = (int(valid[0]), int(valid[-1]) + 1) if valid.size else (0, 0)
-            beats = music_beats(features[first:last], fps=fps, method=config.music_beats) if last > first else np.empty(0)
-            clip_beats[sample.clip] = beats + first / fps
-        window_start = (sample.start + history) / fps
-        beats = clip_beats[sample.clip] - window_start
-        music.append(beats[(beats >= 0) & (beats < horizon / fps)])
-    return music
-
-
-def _audio_columns(
-    motions: np.ndarray,
-    truth: np.ndarray,
-    music: list[np.ndarray],
-    config: EvalConfig,
-    g1: Any,
-    fps: float,
-) -> tuple[dict[str, float | None], dict[str, float | None], dict[str, Any]]:
-    from omg_core.eval.audio_metrics import audio_metrics
-
-    result = audio_metrics(motions, truth, music, fps=fps, g1=g1, fid_std_floor=config.fid_std_floor)
-    metrics = {
-        "beat_align": _clean(result.beat_align),
-        "fid_k": _clean(result.fid_k),
-        "fid_g": _clean(result.fid_g),
-        "pfc": _clean(result.pfc),
-    }
-    reference = {"beat_align": _clean(result.real_beat_align), "pfc": _clean(result.real_pfc)}
-    details = {
-        "num_with_music_beats": result.num_with_music_beats,
-        "music_beats_per_window": float(np.mean([len(b) for b in music])),
-        "beat_method": config.music_beats,
-        "fid": "literature (std + 1e-10)" if config.fid_std_floor is None else f"std floor {config.fid_std_floor:g} x median",
-    }
-    return metrics, reference, details

@@ -36,6 +36,7 @@ from pydantic import PlainSerializer, PlainValidator, SerializationInfo, Validat
 
 from omg_core.errors import ConfigError, PluginError
 from omg_core.plugins import hookspecs
+from omg_core.plugins.signals import SignalSpec
 from omg_core.plugins.spec import ModalityConfig, ModalitySpec, validate_modality_spec
 
 __all__ = [
@@ -50,8 +51,10 @@ __all__ = [
     "UnknownTrackerError",
     "get_modality",
     "get_tracker",
+    "list_eval_tasks",
     "list_modalities",
     "list_trackers",
+    "list_signals",
     "load_plugins",
     "modality_provider",
     "parse_modality_config",
@@ -100,7 +103,7 @@ class PluginInfo:
         registered in-process with :func:`register_plugin`.
     status: "ok", "broken" (failed to load; see error) or "disabled" (by
         OMG_PLUGINS / OMG_DISABLE_PLUGINS).
-    modalities, trackers: the names it registered (empty unless ok).
+    modalities, trackers, eval_tasks: the names it registered (empty unless ok).
     entry_point: the entry point's target, e.g. "omg_modalities.audio:plugin".
     """
 
@@ -111,6 +114,7 @@ class PluginInfo:
     error: str | None = None
     modalities: tuple[str, ...] = ()
     trackers: tuple[str, ...] = ()
+    eval_tasks: tuple[str, ...] = ()
     entry_point: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -122,6 +126,7 @@ class PluginInfo:
             "error": self.error,
             "modalities": list(self.modalities),
             "trackers": list(self.trackers),
+            "eval_tasks": list(self.eval_tasks),
             "entry_point": self.entry_point,
         }
 
@@ -144,6 +149,7 @@ class _State:
     plugin_objects: dict[str, object] = field(default_factory=dict)
     modalities: dict[str, tuple[ModalitySpec, _Provider]] = field(default_factory=dict)
     trackers: dict[str, tuple[Callable[..., Any], _Provider]] = field(default_factory=dict)
+    eval_tasks: dict[str, tuple[Any, _Provider]] = field(default_factory=dict)
 
 
 _state = _State()
@@ -248,10 +254,19 @@ def _check_pending(plugin: object) -> None:
         ) from exc
 
 
-def _collect(plugin: object) -> tuple[list[ModalitySpec], list[tuple[str, Callable[..., Any]]]]:
+def _collect(plugin: object) -> tuple[list[ModalitySpec], list[tuple[str, Callable[..., Any]]], list[Any]]:
     """Call this plugin's own hook implementations with staging register callbacks."""
     modalities: list[ModalitySpec] = []
     trackers: list[tuple[str, Callable[..., Any]]] = []
+    eval_tasks: list[Any] = []
+
+    def register_eval_task(task: Any) -> None:
+        from omg_core.eval.tasks import validate_eval_task  # small: numpy and the column table only
+
+        try:
+            eval_tasks.append(validate_eval_task(task))
+        except PluginError as exc:
+            raise _RegistrationError(f"invalid eval task: {exc}") from exc
 
     def register_modality(spec: ModalitySpec) -> None:
         try:
@@ -269,6 +284,7 @@ def _collect(plugin: object) -> tuple[list[ModalitySpec], list[tuple[str, Callab
     callbacks: dict[str, Callable[..., None]] = {
         "omg_register_modalities": register_modality,
         "omg_register_trackers": register_tracker,
+        "omg_register_eval_tasks": register_eval_task,
     }
     hook_callers = pm.get_hookcallers(plugin) or []
     if not hook_callers:
@@ -291,14 +307,23 @@ def _collect(plugin: object) -> tuple[list[ModalitySpec], list[tuple[str, Callab
                 raise
             except (Exception, SystemExit) as exc:
                 raise PluginError(f"hook {caller.name} raised {type(exc).__name__}: {exc}") from exc
-    return modalities, trackers
+    return modalities, trackers, eval_tasks
 
 
 def _check_unique(
     provider: _Provider,
     modalities: list[ModalitySpec],
     trackers: list[tuple[str, Callable[..., Any]]],
+    eval_tasks: list[Any] = (),  # type: ignore[assignment]
 ) -> None:
+    staged_tasks: set[str] = set()
+    for task in eval_tasks:
+        if task.name in _state.eval_tasks or task.name in staged_tasks:
+            other = _state.eval_tasks[task.name][1].describe() if task.name in _state.eval_tasks else provider.describe()
+            raise PluginError(
+                f'duplicate eval task "{task.name}": {provider.describe()} registers it, but {other} already provides it'
+            )
+        staged_tasks.add(task.name)
     staged: set[str] = set()
     for spec in modalities:
         if spec.name in _state.modalities:
@@ -310,6 +335,7 @@ def _check_unique(
         if spec.name in staged:
             raise PluginError(f'duplicate modality "{spec.name}": registered twice by {provider.describe()}')
         staged.add(spec.name)
+    _check_signals_unique(provider, modalities)
     staged.clear()
     for name, _ in trackers:
         if name in _state.trackers:
@@ -320,6 +346,25 @@ def _check_unique(
         if name in staged:
             raise PluginError(f'duplicate tracker "{name}": registered twice by {provider.describe()}')
         staged.add(name)
+
+
+def _check_signals_unique(provider: _Provider, modalities: list[ModalitySpec]) -> None:
+    """A signal name is a dataset shard kind and a batch key: one owner, and no other modality's name."""
+    owners = {signal.name: name for name, (spec, _) in _state.modalities.items() for signal in spec.signals}
+    names = set(_state.modalities) | {spec.name for spec in modalities}
+    for spec in modalities:
+        for signal in spec.signals:
+            if signal.name in owners:
+                raise PluginError(
+                    f'duplicate signal "{signal.name}": modality "{spec.name}" of {provider.describe()} declares it, '
+                    f'but modality "{owners[signal.name]}" already stores it'
+                )
+            if signal.name in names and signal.name != spec.name:
+                raise PluginError(
+                    f'signal "{signal.name}" of modality "{spec.name}" ({provider.describe()}) takes the name of '
+                    "another modality (a signal may share only its own modality's name)"
+                )
+            owners[signal.name] = spec.name
 
 
 def _add_plugin(
@@ -353,8 +398,8 @@ def _add_plugin(
             raise PluginError(f"{lines} (omg hooks: {signatures})") from exc
         registered = True
         _check_pending(plugin)
-        modalities, trackers = _collect(plugin)
-        _check_unique(provider, modalities, trackers)
+        modalities, trackers, eval_tasks = _collect(plugin)
+        _check_unique(provider, modalities, trackers, eval_tasks)
     # Plugin code may raise anything; it must not take the caller down.
     except (Exception, SystemExit) as exc:  # noqa: BLE001
         if registered and pm.is_registered(plugin):
@@ -366,6 +411,8 @@ def _add_plugin(
         _state.modalities[spec.name] = (spec, provider)
     for tracker_name, factory in trackers:
         _state.trackers[tracker_name] = (factory, provider)
+    for task in eval_tasks:
+        _state.eval_tasks[task.name] = (task, provider)
     _state.plugin_objects[name] = plugin
     return PluginInfo(
         name,
@@ -374,6 +421,7 @@ def _add_plugin(
         "ok",
         modalities=tuple(spec.name for spec in modalities),
         trackers=tuple(tracker_name for tracker_name, _ in trackers),
+        eval_tasks=tuple(task.name for task in eval_tasks),
         entry_point=entry_point,
     )
 
@@ -384,6 +432,7 @@ def _remove_plugin(name: str) -> None:
         pm.unregister(plugin)
     _state.modalities = {key: value for key, value in _state.modalities.items() if value[1].plugin != name}
     _state.trackers = {key: value for key, value in _state.trackers.items() if value[1].plugin != name}
+    _state.eval_tasks = {key: value for key, value in _state.eval_tasks.items() if value[1].plugin != name}
     _state.plugins.pop(name, None)
 
 
@@ -394,6 +443,7 @@ def _reset_locked() -> None:
     _state.plugin_objects.clear()
     _state.modalities.clear()
     _state.trackers.clear()
+    _state.eval_tasks.clear()
     _state.loaded = False
 
 
@@ -520,6 +570,17 @@ def list_modalities() -> dict[str, ModalitySpec]:
         return {name: _state.modalities[name][0] for name in sorted(_state.modalities)}
 
 
+def list_signals() -> dict[str, tuple[str, SignalSpec]]:
+    """Every recorded signal the registered modalities store: ``{signal name: (modality name, SignalSpec)}``."""
+    load_plugins()
+    with _lock:
+        return {
+            signal.name: (name, signal)
+            for name in sorted(_state.modalities)
+            for signal in _state.modalities[name][0].signals
+        }
+
+
 def _broken_hint() -> str:
     broken = [info.name for info in _state.plugins.values() if info.status == "broken"]
     if not broken:
@@ -537,6 +598,13 @@ def get_modality(name: str) -> ModalitySpec:
         close = difflib.get_close_matches(name, list(_state.modalities), n=1)
         suggestion = f' (did you mean "{close[0]}"?)' if close else ""
         raise UnknownModalityError(f'unknown modality "{name}"{suggestion}; available: {available}{_broken_hint()}')
+
+
+def list_eval_tasks() -> dict[str, Any]:
+    """All eval tasks registered through ``omg_register_eval_tasks``, by name (sorted): ``omg eval --task NAME``."""
+    load_plugins()
+    with _lock:
+        return {name: _state.eval_tasks[name][0] for name in sorted(_state.eval_tasks)}
 
 
 def list_trackers() -> dict[str, Callable[..., Any]]:

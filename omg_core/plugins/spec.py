@@ -14,6 +14,9 @@ modality has to provide:
 * which trainable modules turn a Condition into what the backbone consumes
   (:meth:`~ModalitySpec.build_encoder`, :meth:`~ModalitySpec.build_adapter`,
   combined by :class:`ModalityModule`);
+* optionally, the recorded per-frame signals it stores in datasets
+  (:attr:`~ModalitySpec.signals`, :class:`~omg_core.plugins.signals.SignalSpec`) and
+  how a batch of them becomes its Condition (:meth:`~ModalitySpec.from_signals`);
 * optionally, how the modality is derived from the motion itself when a
   dataset lacks it (:meth:`~ModalitySpec.from_motion` on a :class:`MotionWindow`:
   a proxy such as VR keypoints or waypoints, so ``omg finetune --modality NAME``
@@ -30,7 +33,7 @@ import math
 import re
 import typing
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -40,6 +43,7 @@ from torch import nn
 
 from omg_core.errors import OMGError, PluginError
 from omg_core.model.conditioning import Condition, ContextTokens, FrameModulation
+from omg_core.plugins.signals import SignalSpec, validate_signal_spec
 
 __all__ = [
     "INTERFACES",
@@ -231,6 +235,12 @@ class ModalitySpec(ABC):
     name: str
     interface: Interface
     config_class: type[ModalityConfig]
+    # recorded per-frame signals this modality stores in datasets (see omg_core.plugins.signals)
+    signals: tuple[SignalSpec, ...] = ()
+    # one line for ``omg generate --help`` (``--NAME VALUE``): what VALUE is
+    cli_help: str = ""
+    # extra ``omg generate`` options of this modality, ``(option, help)``: given as ``--NAME-OPTION VALUE``
+    cli_options: tuple[tuple[str, str], ...] = ()
 
     def default_config(self) -> ModalityConfig:
         """The config used when the user gives none (the paper's settings for built-ins)."""
@@ -341,6 +351,32 @@ class ModalitySpec(ABC):
         """
         return None
 
+    def from_signals(
+        self, signals: Mapping[str, Condition], window: MotionWindow | None, config: ModalityConfig
+    ) -> Condition | None:
+        """Optional: the batched Condition of this modality from its stored :attr:`signals`, or None.
+
+        ``signals`` maps each declared signal name to ``Condition(value [B,H,channels] float32, mask [B,H] bool)``
+        over the window's H future frames as the dataset stores them (resampled to the dataset's rate, zeros where
+        the mask is False); ``window`` is the batch's motion (None when the batch has no ``qpos``), for signals that
+        need the anchor frame (e.g. world-frame positions made canonical). Return what :meth:`preprocess` +
+        :meth:`collate` would give. The default handles the common case: a frame modality with one signal of
+        ``input_dim`` channels is fed as it is stored.
+        """
+        if self.interface != "frame" or len(self.signals) != 1:
+            raise ConditionError(
+                f"modality {self.name!r}: declares signals {[s.name for s in self.signals]}; override from_signals() "
+                "to turn them into its Condition (the default takes one signal of a frame modality)"
+            )
+        signal = self.signals[0]
+        stored = signals[signal.name]
+        if stored.value.shape[-1] != self.input_dim(config):
+            raise ConditionError(
+                f"modality {self.name!r}: signal {signal.name!r} has {stored.value.shape[-1]} channels, input_dim is "
+                f"{self.input_dim(config)}; override from_signals() to map one to the other"
+            )
+        return Condition(value=stored.value.to(torch.float32), mask=stored.mask)
+
     def from_cli(self, value: str) -> Any:
         """The raw input for a command-line value (``omg generate --NAME VALUE`` / ``--input NAME=VALUE``).
 
@@ -350,6 +386,16 @@ class ModalitySpec(ABC):
         a mapping), with errors naming the file.
         """
         return value
+
+    def from_cli_options(self, value: str, options: Mapping[str, str]) -> Any:
+        """The raw input for ``--NAME VALUE`` given with some of this modality's :attr:`cli_options`.
+
+        ``options`` maps option names to the strings given (``--human-ref-fps 60`` -> ``{"fps": "60"}``). Override it
+        when the modality declares ``cli_options``; the default refuses options.
+        """
+        if options:
+            raise ConditionError(f"modality {self.name!r} takes no command-line options, got {sorted(options)}")
+        return self.from_cli(value)
 
     def official_keys(self) -> OfficialKeys | None:
         """Optional: this modality's place in official OMG release checkpoints (None: it has none)."""
@@ -515,4 +561,25 @@ def validate_modality_spec(spec: object) -> ModalitySpec:
         raise PluginError(f"{label}: input_dim(default_config()) raised {type(exc).__name__}: {exc}") from exc
     if isinstance(dim, bool) or not isinstance(dim, int) or dim <= 0:
         raise PluginError(f"{label}: input_dim() must return a positive int, got {dim!r}")
+    signals = spec.signals
+    if not isinstance(signals, tuple):
+        raise PluginError(f"{label}: signals must be a tuple of SignalSpec, got {type(signals).__name__}")
+    seen: set[str] = set()
+    for signal in signals:
+        validate_signal_spec(signal, label)
+        if signal.name in seen:
+            raise PluginError(f"{label}: signal {signal.name!r} is declared twice")
+        seen.add(signal.name)
+    if not isinstance(spec.cli_help, str):
+        raise PluginError(f"{label}: cli_help must be a string, got {type(spec.cli_help).__name__}")
+    options = spec.cli_options
+    if not isinstance(options, tuple) or not all(
+        isinstance(entry, tuple)
+        and len(entry) == 2
+        and isinstance(entry[0], str)
+        and _NAME_PATTERN.fullmatch(entry[0]) is not None
+        and isinstance(entry[1], str)
+        for entry in options
+    ):
+        raise PluginError(f"{label}: cli_options must be a tuple of (option name [a-z][a-z0-9_]*, help) pairs")
     return spec

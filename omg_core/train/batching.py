@@ -124,6 +124,8 @@ class ConditionBuilder:
     def modality(self, name: str, batch: Mapping[str, Any], size: int) -> Condition:
         """The batched Condition of modality ``name`` (derived from the motion, or null, when the batch lacks it)."""
         spec, config = self.model.spec(name), self.model.modality_configs[name]
+        if spec.signals and all(signal.name in batch for signal in spec.signals):
+            return self._from_signals(name, batch, size)
         value = batch.get(name)
         mask = batch.get(mask_key(name))
         if mask is not None:
@@ -146,6 +148,48 @@ class ConditionBuilder:
         raise ModelInputError(
             f"batch[{name!r}]: expected a tensor of preprocessed features or a list of raw inputs, "
             f"got {type(value).__name__}"
+        )
+
+    def _from_signals(self, name: str, batch: Mapping[str, Any], size: int) -> Condition:
+        """``spec.from_signals`` on the batch's stored signals of modality ``name`` (null where it returns None)."""
+        spec, config = self.model.spec(name), self.model.modality_configs[name]
+        signals: dict[str, Condition] = {}
+        for signal in spec.signals:
+            value, mask = batch[signal.name], batch.get(mask_key(signal.name))
+            expected = (size, self.horizon, signal.channels)
+            if not isinstance(value, Tensor) or tuple(value.shape) != expected:
+                got = _shape(value) if isinstance(value, Tensor) else type(value).__name__
+                raise ModelInputError(f"batch[{signal.name!r}]: expected signal {list(expected)}, got {got}")
+            if not isinstance(mask, Tensor) or mask.dtype != torch.bool or tuple(mask.shape) != expected[:2]:
+                got = f"{mask.dtype} {_shape(mask)}" if isinstance(mask, Tensor) else type(mask).__name__
+                raise ModelInputError(f"batch[{mask_key(signal.name)!r}]: expected bool {list(expected[:2])}, got {got}")
+            signals[signal.name] = Condition(value=value.to(torch.float32), mask=mask)
+        condition = spec.from_signals(signals, self._window(batch, size), config)
+        if condition is None:
+            return spec.null_condition(config, size, self.horizon)
+        try:
+            validate_derived_condition(spec, config, condition, batch_size=size, horizon=self.horizon)
+        except PluginError:
+            validate_derived_condition(
+                spec, config, condition, batch_size=size, horizon=self.horizon, where=_provider(name)
+            )
+        return condition
+
+    def _window(self, batch: Mapping[str, Any], size: int) -> MotionWindow | None:
+        """The batch's window motion (None when the batch has no ``qpos``/``anchor_qpos``)."""
+        qpos, anchor = batch.get("qpos"), batch.get("anchor_qpos")
+        if qpos is None or anchor is None:
+            return None
+        config = self.model.config
+        length = config.history_len + config.horizon
+        if not isinstance(qpos, Tensor) or tuple(qpos.shape) != (size, length, 36):
+            got = _shape(qpos) if isinstance(qpos, Tensor) else type(qpos).__name__
+            raise ModelInputError(f"batch['qpos']: expected [B={size},{length},36] world-frame window qpos, got {got}")
+        if not isinstance(anchor, Tensor) or tuple(anchor.shape) != (size, 36):
+            got = _shape(anchor) if isinstance(anchor, Tensor) else type(anchor).__name__
+            raise ModelInputError(f"batch['anchor_qpos']: expected [B={size},36], got {got}")
+        return MotionWindow(
+            qpos=qpos.to(torch.float32), anchor_qpos=anchor.to(torch.float32), history_len=config.history_len, fps=self.fps
         )
 
     def _derive(self, name: str, batch: Mapping[str, Any], size: int) -> Condition | None:

@@ -53,6 +53,7 @@ __all__ = [
     "file_features",
     "frame_geometry",
     "num_frames",
+    "omg_register_eval_tasks",
     "omg_register_modalities",
     "pad_to_horizon",
     "read_audio",
@@ -66,3 +67,11 @@ __all__ = [
 def omg_register_modalities(register):
     """Register the audio modality."""
     register(AudioSpec())
+
+
+@hookimpl
+def omg_register_eval_tasks(register):
+    """Register ``omg eval --task audio``."""
+    from omg_modalities.audio.eval_task import AudioTask
+
+    register(AudioTask())

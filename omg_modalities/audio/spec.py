@@ -211,6 +211,7 @@ class AudioSpec(ModalitySpec):
     name = "audio"
     interface = "frame"
     config_class = AudioConfig
+    cli_help = "Music or speech file (WAV/OGG/FLAC...)"
 
     def input_dim(self, config: AudioConfig) -> int:
         return FEATURE_DIM

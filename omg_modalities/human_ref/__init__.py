@@ -68,6 +68,7 @@ __all__ = [
     "human_ref_joints",
     "load_human_reference",
     "mixamo_to_smpl_joints",
+    "omg_register_eval_tasks",
     "omg_register_modalities",
     "preprocess_human_ref",
     "resample_positions",
@@ -80,3 +81,11 @@ __all__ = [
 def omg_register_modalities(register):
     """Register the ``human_ref`` modality."""
     register(HumanRefSpec())
+
+
+@hookimpl
+def omg_register_eval_tasks(register):
+    """Register ``omg eval --task human_ref``."""
+    from omg_modalities.human_ref.eval_task import HumanRefTask
+
+    register(HumanRefTask())

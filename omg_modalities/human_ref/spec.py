@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -83,6 +84,27 @@ class HumanRefSpec(ModalitySpec):
     name = "human_ref"
     interface = "frame"
     config_class = HumanRefConfig
+    cli_help = "Human reference joints (.npy/.npz); placed at the robot (align_to_anchor) at every plan"
+    cli_options = (("fps", "Frame rate of a --human-ref .npy file"),)
+
+    def from_cli(self, value: str) -> dict[str, Any]:
+        return self.from_cli_options(value, {})
+
+    def from_cli_options(self, value: str, options: Mapping[str, str]) -> dict[str, Any]:
+        # A recording comes from another world frame: align it to the robot at every plan.
+        raw: dict[str, Any] = {"path": value, "align_to_anchor": True}
+        unknown = sorted(set(options) - {"fps"})
+        if unknown:
+            raise ConditionError(f"human_ref: unknown option(s) {unknown}; it takes fps")
+        if "fps" in options:
+            try:
+                fps = float(options["fps"])
+            except ValueError:
+                raise ConditionError(f"--human-ref-fps: expected a frame rate, got {options['fps']!r}") from None
+            if not (np.isfinite(fps) and fps > 0):
+                raise ConditionError(f"--human-ref-fps: expected a finite frame rate > 0, got {options['fps']!r}")
+            raw["fps"] = fps
+        return raw
 
     def input_dim(self, config: HumanRefConfig) -> int:
         return FEATURE_DIM

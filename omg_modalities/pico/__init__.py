@@ -46,6 +46,7 @@ __all__ = [
     "PicoSpec",
     "g1_proxy_pico_keypoints",
     "load_pico_keypoints",
+    "omg_register_eval_tasks",
     "omg_register_modalities",
     "openxr_to_omg",
     "pico_features",
@@ -60,3 +61,11 @@ __all__ = [
 def omg_register_modalities(register):
     """Register the ``pico`` modality."""
     register(PicoSpec())
+
+
+@hookimpl
+def omg_register_eval_tasks(register):
+    """Register ``omg eval --task pico``."""
+    from omg_modalities.pico.eval_task import PicoTask
+
+    register(PicoTask())

@@ -80,6 +80,10 @@ class PicoSpec(ModalitySpec):
     name = "pico"
     interface = "frame"
     config_class = PicoConfig
+    cli_help = "Pico VR keypoints recording (.npz)"
+
+    def from_cli(self, value: str) -> dict[str, Any]:
+        return {"path": value}
 
     def input_dim(self, config: PicoConfig) -> int:
         return FEATURE_DIM

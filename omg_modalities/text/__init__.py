@@ -44,6 +44,7 @@ __all__ = [
     "embedding_cache",
     "load_frozen_encoder",
     "load_tokenizer",
+    "omg_register_eval_tasks",
     "omg_register_modalities",
     "read_encoder_width",
     "release_text_encoders",
@@ -55,3 +56,11 @@ __all__ = [
 @hookimpl
 def omg_register_modalities(register: Callable[[ModalitySpec], None]) -> None:
     register(TextSpec())
+
+
+@hookimpl
+def omg_register_eval_tasks(register):
+    """Register ``omg eval --task text``."""
+    from omg_modalities.text.eval_task import TextTask
+
+    register(TextTask())

@@ -35,6 +35,7 @@ class TextSpec(ModalitySpec):
     name = "text"
     interface = "context"
     config_class = TextConfig
+    cli_help = "Text prompt"
 
     def input_dim(self, config: TextConfig) -> int:
         return config.embed_dim

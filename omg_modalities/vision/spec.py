@@ -48,6 +48,7 @@ class VisionSpec(ModalitySpec):
     name = "vision"
     interface = "context"
     config_class = VisionConfig
+    cli_help = "IMAGE:COMMAND, an egocentric frame and one of the model's commands"
 
     def input_dim(self, config: VisionConfig) -> int:
         return config.patch_dim

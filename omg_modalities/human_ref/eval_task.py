@@ -1,0 +1,50 @@
+"""``omg eval --task human_ref``: motion retargeting from a human reference (paper table: reconstruction errors).
+
+Windows qualify when the dataset stores a human reference over their whole
+future; the model is conditioned on those world-frame joints. The task's
+columns are the reconstruction errors against the window's real future and the
+tracker's errors against the target motion.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from omg_core.eval.columns import FAILURE_COLUMNS, PHYSICAL_COLUMNS, Column, tracker_columns
+from omg_core.eval.tasks import EvalTask, TaskContext
+
+__all__ = ["HumanRefTask"]
+
+
+class HumanRefTask(EvalTask):
+    name = "human_ref"
+    modality = "human_ref"
+    num_samples = 512
+    condition = "a human reference over the whole future"
+
+    @property
+    def columns(self) -> list[Column]:
+        return [
+            Column("mpjpe_mm", "MPJPE", "lower", unit="mm"),
+            Column("g_mpjpe_mm", "g-MPJPE", "lower", unit="mm"),
+            Column("ee_error_mm", "EE Error", "lower", unit="mm"),
+            Column("e_vel_mm", "E_vel", "lower", unit="mm/frame"),
+            Column("e_acc_mm", "E_acc", "lower", unit="mm/frame^2"),
+            *PHYSICAL_COLUMNS,
+            *tracker_columns("Target "),
+            *FAILURE_COLUMNS,
+        ]
+
+    def eligible(self, batch: Mapping[str, Any]) -> np.ndarray:
+        if "human_ref_mask" not in batch:
+            return np.zeros(len(batch["clip"]), dtype=bool)
+        return batch["human_ref_mask"].numpy().all(axis=1)
+
+    def inputs(self, sample: Any, context: TaskContext, future_qpos: np.ndarray) -> dict[str, Any]:
+        first, end = context.future_frames(sample)
+        horizon = end - first
+        joints = np.asarray(context.dataset.store.clip_array("human", sample.clip)[first:end], dtype=np.float64)
+        return {"human_ref": {"joints": joints.reshape(horizon, -1, 3), "fps": context.fps}}  # (H, 66) -> (H, 22, 3)
