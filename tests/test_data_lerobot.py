@@ -183,10 +183,16 @@ def test_task_runs_are_text_segments(built: DatasetStore) -> None:
 
 
 def test_frame_aligned_audio_and_human_reference(built: DatasetStore, real: dict) -> None:
+    from omg_core.model.conditioning import Condition
+    from omg_core.plugins import get_modality
+    from omg_core.plugins.spec import MotionWindow
     from omg_modalities.human_ref.canonical import human_ref_features
 
     dataset = WindowDataset(built)
     batch = dataset.get_batch(np.arange(len(dataset)))
+    spec = get_modality("human_ref")  # the stored world-frame joints become its canonical condition
+    window = MotionWindow(batch["qpos"], batch["anchor_qpos"], history_len=10, fps=30.0)
+    human_ref = spec.from_signals({"human": Condition(batch["human"], batch["human_mask"])}, window, spec.default_config())
     joints = torch.from_numpy(real["joints"].astype(np.float64))
     for b, clip in enumerate(batch["clip"]):
         future = np.arange(batch["start"][b].item() + 10, batch["start"][b].item() + 70)
@@ -195,12 +201,12 @@ def test_frame_aligned_audio_and_human_reference(built: DatasetStore, real: dict
             valid = future < 150
             np.testing.assert_array_equal(batch["audio"][b].numpy()[valid], real["audio"][future[valid]])
             expected = human_ref_features(joints[future], batch["anchor_qpos"][b].double())
-            assert (batch["human_ref"][b].double() - expected).abs().max().item() < 1e-5
+            assert (human_ref.value[b].double() - expected).abs().max().item() < 1e-5
         else:
-            assert not batch["audio_mask"][b].any() and not batch["human_ref_mask"][b].any()
-    summary = built.summary()["modalities"]
-    assert summary["audio"]["clips"] == 1 and summary["audio"]["frames"] == 150
-    assert summary["human_ref"] == {"clips": 1, "frames": 197}
+            assert not batch["audio_mask"][b].any() and not batch["human_mask"][b].any()
+    summary = built.summary()["signals"]
+    assert summary["audio"] == {"channels": 35, "clips": 1, "frames": 150}
+    assert summary["human"] == {"channels": 66, "clips": 1, "frames": 197}
 
 
 def test_broken_episodes_are_rejected_with_reasons(tmp_path: Path, real: dict) -> None:

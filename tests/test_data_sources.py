@@ -99,15 +99,15 @@ def test_sidecar_phrase_cuts_audio_reference_and_offset_human_reference(
     store = DatasetStore.open(result.path)
     meta = store.clips[0]
     assert meta["audio_ref"]["path"].endswith("trumpet_loop_90bpm.ogg") and meta["audio_ref"]["offset_s"] == 0.25
-    assert meta["modalities"]["audio_ref"] and meta["modalities"]["audio_frames"] == 0
+    assert "audio" not in meta["modalities"]["signals"]  # a reference, no precomputed features
     assert [(int(s), int(e)) for _, s, e, _ in store.segments] == [(0, 78), (78, 150)]  # cut at 2.6 s and 5.0 s
     assert [(d.start, d.end) for d in store.report().dropped_segments] == [(150, 204)]
     # Motion frame k at 30 FPS is human time k/30 - 1 s: valid from frame 30 to 30 + 49 * 3.
     mask = store.clip_array("human_mask", 0)
     assert mask.sum() == 148 and mask[30] and not mask[29] and mask[177] and not mask[178]
     np.testing.assert_allclose(store.clip_array("human", 0)[30 + 3 * 7], human[7].reshape(66), atol=1e-6)
-    assert not store.has_audio and store.has_human
-    assert result.summary["modalities"]["audio"]["references"] == 1
+    assert store.signals == {"human": 66}
+    assert result.summary["signals"]["human"] == {"channels": 66, "clips": 1, "frames": 148}
 
 
 def test_resample_frames_interpolates_and_masks() -> None:

@@ -86,8 +86,8 @@ def test_batch_contract(dataset: WindowDataset) -> None:
         "text_mask": ((5,), torch.bool),
         "audio": ((5, 60, 35), torch.float32),
         "audio_mask": ((5, 60), torch.bool),
-        "human_ref": ((5, 60, 66), torch.float32),
-        "human_ref_mask": ((5, 60), torch.bool),
+        "human": ((5, 60, 66), torch.float32),  # the human_ref plugin's recorded signal, world frame
+        "human_mask": ((5, 60), torch.bool),
         "start": ((5,), torch.int64),
     }
     for key, (shape, dtype) in expected.items():
@@ -173,9 +173,17 @@ def test_captions_follow_segments_and_are_chosen_deterministically(dataset: Wind
 
 
 def test_audio_and_human_ref_are_aligned_with_the_future(dataset: WindowDataset, source: dict) -> None:
+    from omg_core.model.conditioning import Condition
+    from omg_core.plugins import get_modality
+    from omg_core.plugins.spec import MotionWindow
     from omg_modalities.human_ref.canonical import human_ref_features
 
     batch = _all(dataset)
+    spec = get_modality("human_ref")  # the stored world-frame joints become its canonical condition
+    window = MotionWindow(batch["qpos"], batch["anchor_qpos"], history_len=10, fps=30.0)
+    human_ref = spec.from_signals(
+        {"human": Condition(batch["human"], batch["human_mask"])}, window, spec.default_config()
+    )
     joints30 = torch.from_numpy(source["joints60"][::2].astype(np.float64))  # 60 -> 30 FPS lands on every 2nd frame
     audio = source["audio"]
     annotated = [b for b, clip in enumerate(batch["clip"]) if clip.endswith(ANNOTATED)]
@@ -187,11 +195,13 @@ def test_audio_and_human_ref_are_aligned_with_the_future(dataset: WindowDataset,
         np.testing.assert_array_equal(batch["audio_mask"][b].numpy(), valid)
         np.testing.assert_allclose(batch["audio"][b].numpy()[valid], audio[future[valid]], rtol=0, atol=0)
         assert not batch["audio"][b].numpy()[~valid].any()
-        assert batch["human_ref_mask"][b].all()
+        assert batch["human_mask"][b].all() and human_ref.mask[b].all()
+        assert (batch["human"][b].double() - joints30[future].reshape(60, 66)).abs().max().item() < 1e-5
         expected = human_ref_features(joints30[future], batch["anchor_qpos"][b].double())
-        assert (batch["human_ref"][b].double() - expected).abs().max().item() < 1e-5
-    assert not batch["audio_mask"][others].any() and not batch["human_ref_mask"][others].any()
-    assert not batch["audio"][others].any() and not batch["human_ref"][others].any()
+        assert (human_ref.value[b].double() - expected).abs().max().item() < 1e-5
+    assert not batch["audio_mask"][others].any() and not batch["human_mask"][others].any()
+    assert not batch["audio"][others].any() and not batch["human"][others].any()
+    assert not human_ref.value[others].any()
 
 
 def test_single_items_collate_to_the_batch(dataset: WindowDataset) -> None:

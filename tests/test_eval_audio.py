@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from omg_core.errors import ConfigError, MotionFormatError
-from omg_core.eval.audio_metrics import (
+from omg_modalities.audio.metrics import (
     audio_metrics,
     beat_align,
     beat_align_batch,

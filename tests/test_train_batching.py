@@ -100,7 +100,7 @@ def test_shared_dataset_has_both_splits_and_captions(train_dataset_dir):
     assert len(train) > 300 and len(val) > 50
     batch = train.get_batch([0, len(train) - 1])
     assert all(batch["text"]) and batch["text_mask"].all()
-    assert batch["human_ref"].shape == (2, 60, 66) and batch["human_ref_mask"].all()
+    assert batch["human"].shape == (2, 60, 66) and batch["human_mask"].all()  # the human_ref plugin's signal
 
 
 def test_history_and_future_become_the_history_condition_and_target(window_batch):

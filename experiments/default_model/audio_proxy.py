@@ -9,11 +9,11 @@ as at inference); the original clip stays in the dataset unchanged, without
 audio. The recipe, per clip:
 
 1. **Motion beats**: local minima of the mean body speed (Bailando's
-   definition, :func:`omg_core.eval.audio_metrics.motion_beats`) of the clip
+   definition, :func:`omg_modalities.audio.metrics.motion_beats`) of the clip
    at 30 FPS.
 2. **Music**: one recording looped from a seeded start offset; its beats come
    from the same tracker the BeatAlign metric uses
-   (:func:`~omg_core.eval.audio_metrics.music_beats`).
+   (:func:`~omg_modalities.audio.metrics.music_beats`).
 3. **Alignment**: a dynamic programme pairs music beats with motion beats,
    monotonically, maximizing the music beats that get a motion beat minus a
    penalty for every music beat skipped between two pairs and for speed
@@ -178,7 +178,7 @@ def retime_clip(
     """The retimed copy of one clip (``qpos60``: its wxyz motion at 60 FPS) dancing to one of ``choices``."""
     from scipy.interpolate import PchipInterpolator
 
-    from omg_core.eval.audio_metrics import BEAT_SIGMA_FRAMES, beat_align, motion_beats, music_beats
+    from omg_modalities.audio.metrics import BEAT_SIGMA_FRAMES, beat_align, motion_beats, music_beats
     from omg_core.motion.g1 import G1
     from omg_modalities.audio.features import extract_features
     from omg_modalities.audio.io import read_audio

@@ -93,17 +93,13 @@ def print_summary(summary: dict[str, Any], console: Console, title: str | None =
     console.print(sources)
 
     modalities = summary["modalities"]
-    table = Table(title="Modalities", title_justify="left")
-    for column in ("Modality", "Clips", "Detail"):
+    table = Table(title="Modalities and recorded signals", title_justify="left")
+    for column in ("Data", "Clips", "Detail"):
         table.add_column(column, justify="left" if column != "Clips" else "right")
-    text = modalities["text"]
-    table.add_row("text", str(text["clips"]), f"{text['segments']} captioned segments, {text['windows']} windows")
-    audio = modalities["audio"]
+    captions = modalities["text"]
     table.add_row(
-        "audio", str(audio["clips"]), f"{audio['frames']} frames of features, {audio['references']} audio references"
+        "captions", str(captions["clips"]), f"{captions['segments']} captioned segments, {captions['windows']} windows"
     )
-    human = modalities["human_ref"]
-    table.add_row("human_ref", str(human["clips"]), f"{human['frames']} frames")
     for name, signal in summary.get("signals", {}).items():
         table.add_row(f"signal {name}", str(signal["clips"]), f"{signal['frames']} frames x {signal['channels']} channels")
     console.print(table)

@@ -119,10 +119,6 @@ def prepare_clip(clip: SourceClip, g1: G1, options: BuildOptions) -> tuple[ClipA
     arrays = ClipArrays(
         qpos=qpos.astype(np.float32),
         world=world,
-        audio=clip.audio_features,
-        audio_mask=clip.audio_mask,
-        human=clip.human,
-        human_mask=clip.human_mask,
         signals=signal_arrays(clip.signals),
     )
     issues = [issue.to_dict() for issue in (*clip.issues, *report.issues)]
@@ -143,10 +139,10 @@ def prepare_clip(clip: SourceClip, g1: G1, options: BuildOptions) -> tuple[ClipA
         "issues": issues,
         "modalities": {
             "text": bool(clip.captions or clip.text_spans),
-            "audio_frames": int(clip.audio_mask.sum()) if clip.audio_mask is not None else 0,
-            "audio_ref": clip.audio is not None,
-            "human_frames": int(clip.human_mask.sum()) if clip.human_mask is not None else 0,
-            "signals": {name: int(stored.mask.sum()) for name, stored in sorted(clip.signals.items())},
+            "signals": {
+                name: {"frames": int(stored.mask.sum()), "channels": int(stored.values.shape[1])}
+                for name, stored in sorted(clip.signals.items())
+            },
         },
     }
     return arrays, meta

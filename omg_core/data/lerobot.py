@@ -10,9 +10,13 @@ Layout read (LeRobot v3, "file-based" chunks)::
 
 Frame columns used: ``observation.state`` (qpos36: root xyz, quaternion wxyz,
 29 joints), ``index``, ``episode_index``, ``frame_index``, ``timestamp``,
-``task_index``; optional ``omg.condition.has_text``, ``omg.audio.feature``
-(35-D) with ``omg.condition.has_audio``, ``omg.humanref.motion`` (66-D =
-22 world-frame joints) with ``omg.condition.has_humanref``. Episode columns
+``task_index``; optional ``omg.condition.has_text``, and the column of every
+recorded signal an installed modality declares (:attr:`SignalSpec.lerobot_column
+<omg_core.plugins.SignalSpec.lerobot_column>`, with its bool
+``lerobot_mask_column``): the OMG-Data release's ``omg.audio.feature`` (35-D,
+with ``omg.condition.has_audio``) and ``omg.humanref.motion`` (66-D = 22
+world-frame joints, with ``omg.condition.has_humanref``) come in through the
+audio and human_ref plugins that declare them. Episode columns
 used when present: ``tasks``, ``omg/dataset`` (the source, for balancing),
 ``omg/source_id`` (episodes of one source sequence share a split),
 ``omg/split``, ``omg/segment_index``, ``omg/source_start_frame``,
@@ -35,7 +39,8 @@ import numpy as np
 
 from omg_core.data.errors import ClipRejected, SourceError
 from omg_core.data.options import BuildOptions
-from omg_core.data.records import AUDIO_DIM, HUMAN_DIM, SourceClip, SourceItem, TextSpan
+from omg_core.data.records import SourceClip, SourceItem, TextSpan
+from omg_core.data.signals import StoredSignal, build_signals
 from omg_core.data.sidecars import CaptionEntry, resample_frames
 from omg_core.data.sources import FileHasher, _tree_hash
 from omg_core.data.validate import check_frame_array
@@ -44,23 +49,14 @@ from omg_core.motion.io import Motion, resample_qpos
 from omg_core.motion.validation import ValidationReport, validate_qpos
 
 __all__ = [
-    "AUDIO_COLUMN",
-    "AUDIO_MASK_COLUMN",
-    "HUMAN_COLUMN",
-    "HUMAN_MASK_COLUMN",
     "STATE_COLUMN",
     "TEXT_MASK_COLUMN",
     "LeRobotSource",
 ]
 
 STATE_COLUMN = "observation.state"
-AUDIO_COLUMN = "omg.audio.feature"
-AUDIO_MASK_COLUMN = "omg.condition.has_audio"
-HUMAN_COLUMN = "omg.humanref.motion"
-HUMAN_MASK_COLUMN = "omg.condition.has_humanref"
 TEXT_MASK_COLUMN = "omg.condition.has_text"
 _FRAME_COLUMNS = ("index", "episode_index", "frame_index", "timestamp", "task_index", STATE_COLUMN)
-_OPTIONAL_FRAME_COLUMNS = (TEXT_MASK_COLUMN, AUDIO_COLUMN, AUDIO_MASK_COLUMN, HUMAN_COLUMN, HUMAN_MASK_COLUMN)
 _EPISODE_COLUMNS = ("episode_index", "length", "dataset_from_index", "dataset_to_index")
 
 
@@ -136,13 +132,23 @@ class LeRobotSource:
         self._check_info()
         self.fps = float(self.info["fps"])
         features = self.info["features"]
-        self.has_audio_column = AUDIO_COLUMN in features
-        self.has_human_column = HUMAN_COLUMN in features
-        if self.has_audio_column and abs(self.fps - options.fps) > 1e-6:
-            raise SourceError(
-                f"{info_path}: data is at {self.fps:g} fps with frame-aligned audio features; build with "
-                f"--fps {self.fps:g} (resampling audio features is not supported)"
-            )
+        registered, _ = build_signals({})
+        # the recorded signals this root carries: those whose column an installed modality declares
+        self.signals = {
+            name: spec for name, spec in registered.items() if spec.lerobot_column is not None and spec.lerobot_column in features
+        }
+        for name, spec in self.signals.items():
+            shape = list(features[spec.lerobot_column].get("shape", []))
+            if shape != [spec.channels]:
+                raise SourceError(
+                    f"{info_path}: features.{spec.lerobot_column}.shape is {features[spec.lerobot_column].get('shape')}, "
+                    f"expected [{spec.channels}] (signal {name!r})"
+                )
+            if not spec.resample and abs(self.fps - options.fps) > 1e-6:
+                raise SourceError(
+                    f"{info_path}: data is at {self.fps:g} fps with frame-aligned {spec.lerobot_column} (signal "
+                    f"{name!r}, which is not resampled); build with --fps {self.fps:g}"
+                )
         self.tasks_path = self.root / "meta" / "tasks.parquet"
         self.tasks = self._read_tasks()
         self.episode_files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
@@ -176,11 +182,6 @@ class LeRobotSource:
         shape = list(features[STATE_COLUMN].get("shape", []))
         if shape != [QPOS_DIM]:
             raise SourceError(f"{path}: features.{STATE_COLUMN}.shape is {shape}, expected [{QPOS_DIM}] (qpos36)")
-        for column, dim in ((AUDIO_COLUMN, AUDIO_DIM), (HUMAN_COLUMN, HUMAN_DIM)):
-            if column in features and list(features[column].get("shape", [])) != [dim]:
-                raise SourceError(
-                    f"{path}: features.{column}.shape is {features[column].get('shape')}, expected [{dim}]"
-                )
 
     def _read_tasks(self) -> dict[int, str]:
         if not self.tasks_path.is_file():
@@ -290,7 +291,10 @@ class LeRobotSource:
             schema_names = set(_pq().read_schema(path).names)
         except (pa.ArrowException, OSError) as exc:
             raise ClipRejected("unreadable", f"{path}: not a readable parquet file ({exc})") from exc
-        columns = [c for c in (*_FRAME_COLUMNS, *_OPTIONAL_FRAME_COLUMNS) if c in schema_names]
+        optional = [TEXT_MASK_COLUMN]
+        for spec in self.signals.values():
+            optional += [c for c in (spec.lerobot_column, spec.lerobot_mask_column) if c is not None]
+        columns = [c for c in (*_FRAME_COLUMNS, *optional) if c in schema_names]
         missing = [c for c in _FRAME_COLUMNS if c not in schema_names]
         if missing:
             raise ClipRejected("column_count", f"{path}: frame table lacks columns {missing}")
@@ -319,12 +323,11 @@ class LeRobotSource:
             names = part.column_names
             if TEXT_MASK_COLUMN in names:
                 piece["has_text"] = _scalar(part.column(TEXT_MASK_COLUMN)).astype(bool)
-            for column, key, dim in ((AUDIO_COLUMN, "audio", AUDIO_DIM), (HUMAN_COLUMN, "human", HUMAN_DIM)):
-                if column in names:
-                    piece[key] = _fixed_width(part.column(column), dim, column, path)
-            for column, key in ((AUDIO_MASK_COLUMN, "audio_mask"), (HUMAN_MASK_COLUMN, "human_mask")):
-                if column in names:
-                    piece[key] = _scalar(part.column(column)).astype(bool)
+            for name, spec in self.signals.items():
+                if spec.lerobot_column in names:
+                    piece[name] = _fixed_width(part.column(spec.lerobot_column), spec.channels, spec.lerobot_column, path)
+                if spec.lerobot_mask_column is not None and spec.lerobot_mask_column in names:
+                    piece[f"{name}_mask"] = _scalar(part.column(spec.lerobot_mask_column)).astype(bool)
             pieces.append(piece)
         if not pieces:
             raise ClipRejected(
@@ -406,25 +409,22 @@ class LeRobotSource:
             issues=list(report.issues),
         )
         clip.text_spans = self._text_spans(rows, frames, num_native)
-        if "audio" in rows:
-            mask = rows.get("audio_mask", np.ones(count, dtype=bool))
-            if mask.any():
-                clip.audio_features, clip.audio_mask = check_frame_array(
-                    rows["audio"], mask, name=AUDIO_COLUMN, dim=AUDIO_DIM, frames=frames, source=label
-                )
-        if "human" in rows:
-            mask = rows.get("human_mask", np.ones(count, dtype=bool))
-            if mask.any():
-                values, mask = check_frame_array(
-                    rows["human"], mask, name=HUMAN_COLUMN, dim=HUMAN_DIM, frames=count, source=label
-                )
-                if frames != count:
-                    resampled, inside = resample_frames(values, self.fps, target_fps, frames)
-                    # a resampled frame is valid only if both neighbours were
-                    valid, _ = resample_frames(mask[:, None].astype(np.float64), self.fps, target_fps, frames)
-                    mask = inside & (valid[:, 0] > 1.0 - 1e-9)
-                    values = np.where(mask[:, None], resampled, 0.0).astype(np.float32)
-                clip.human, clip.human_mask = values, mask
+        for name, spec in self.signals.items():
+            if name not in rows:
+                continue
+            mask = rows.get(f"{name}_mask", np.ones(count, dtype=bool))
+            if not mask.any():
+                continue
+            values, mask = check_frame_array(
+                rows[name], mask, name=str(spec.lerobot_column), dim=spec.channels, frames=count, source=label
+            )
+            if frames != count:  # only resampled signals get here (the others need the source's fps)
+                resampled, inside = resample_frames(values, self.fps, target_fps, frames)
+                # a resampled frame is valid only if both neighbours were
+                valid, _ = resample_frames(mask[:, None].astype(np.float64), self.fps, target_fps, frames)
+                mask = inside & (valid[:, 0] > 1.0 - 1e-9)
+                values = np.where(mask[:, None], resampled, 0.0).astype(np.float32)
+            clip.signals[name] = StoredSignal(np.asarray(values, dtype=np.float32), np.asarray(mask, dtype=bool))
         return clip
 
     def _check_timestamps(self, timestamps: np.ndarray, label: str) -> None:

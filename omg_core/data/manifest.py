@@ -55,7 +55,7 @@ FILE_NAME_PATTERN = (
 Hex64 = Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{64}$")]
 FileName = Annotated[str, StringConstraints(pattern=FILE_NAME_PATTERN)]
 # the core's kinds; any other kind must be a recorded signal the manifest describes (``signals``), or its mask
-CORE_SHARD_KINDS = ("qpos", "world", "audio", "audio_mask", "human", "human_mask")
+CORE_SHARD_KINDS = ("qpos", "world")
 ShardKind = Annotated[str, StringConstraints(pattern=r"^[a-z][a-z0-9_]{0,63}$")]
 
 
@@ -131,12 +131,15 @@ class DatasetManifest(_Strict):
 
     @model_validator(mode="after")
     def _kinds_are_known(self) -> DatasetManifest:
+        kinds = set(self.shard_kinds)
         for kind in self.shard_kinds:
             signal = kind[: -len("_mask")] if kind.endswith("_mask") else kind
-            if kind not in CORE_SHARD_KINDS and signal not in self.signals:
+            # a signal is described in 'signals', or (datasets from before that record) listed with its mask
+            paired = signal != kind or f"{kind}_mask" in kinds
+            if kind not in CORE_SHARD_KINDS and signal not in self.signals and not (paired and signal in kinds):
                 raise ValueError(
-                    f"shard kind {kind!r} is neither a core kind nor a signal described in 'signals' "
-                    f"({sorted(self.signals) or 'none'})"
+                    f"shard kind {kind!r} is neither a motion kind ({', '.join(CORE_SHARD_KINDS)}) nor a signal "
+                    f"described in 'signals' ({sorted(self.signals) or 'none'}) or listed with its mask"
                 )
         for name in self.signals:
             if name not in self.shard_kinds or f"{name}_mask" not in self.shard_kinds:
@@ -198,9 +201,7 @@ class ModalityFlags(BaseModel):
     model_config = ConfigDict(extra="allow", strict=True)
 
     text: bool
-    audio_frames: int = Field(ge=0)
-    audio_ref: bool
-    human_frames: int = Field(ge=0)
+    signals: dict[str, dict[str, int]] = Field(default_factory=dict)  # name -> frames, channels (older: NAME_frames)
 
 
 class ClipRecord(BaseModel):

@@ -9,15 +9,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from omg_core.motion.io import Motion
 from omg_core.motion.validation import ValidationIssue
 
-__all__ = ["AUDIO_DIM", "HUMAN_DIM", "AudioRef", "Rejection", "SourceClip", "SourceItem", "TextSpan"]
-
-AUDIO_DIM = 35  # the paper's per-frame audio features
-HUMAN_DIM = 66  # 22 human joints x 3
+__all__ = ["AudioRef", "Rejection", "SourceClip", "SourceItem", "TextSpan"]
 
 
 @dataclass(frozen=True)
@@ -64,9 +60,9 @@ class SourceClip:
         text_spans: text annotations with frame boundaries.
         phrase_cuts: audio phrase boundaries (frames) to segment at.
         audio: reference to the audio file, if any.
-        audio_features: (T, 35) float32 precomputed features and audio_mask (T,) bool, if the source has them.
-        human: (T, 66) float32 world-frame human reference joints and human_mask (T,) bool, if any.
-        signals: recorded signals of plugin modalities (:mod:`omg_core.plugins.signals`), by signal name.
+        signals: recorded signals (:mod:`omg_core.plugins.signals`) by name, each a
+            :class:`~omg_core.data.signals.StoredSignal` at the dataset fps (e.g. a sidecar's precomputed
+            ``audio`` features, its ``human`` reference joints, a plugin's IMU recording).
         files: every file whose content defines this clip (hashed for the cache and the manifest).
         sidecars: where the optional modalities came from (JSON-ready).
         meta: source-specific extras (JSON-ready).
@@ -82,10 +78,6 @@ class SourceClip:
     text_spans: tuple[TextSpan, ...] = ()
     phrase_cuts: tuple[int, ...] = ()
     audio: AudioRef | None = None
-    audio_features: np.ndarray | None = None
-    audio_mask: np.ndarray | None = None
-    human: np.ndarray | None = None
-    human_mask: np.ndarray | None = None
     signals: dict[str, Any] = field(default_factory=dict)  # plugin signals: name -> data.signals.StoredSignal
     files: tuple[Path, ...] = ()
     sidecars: dict[str, Any] = field(default_factory=dict)

@@ -19,11 +19,13 @@ t = 0)::
 - ``text``: annotation spans (``caption`` may replace ``captions`` for one).
 - ``audio.path`` / ``offset_s``: the audio file and the audio time at motion
   frame 0 — stored as a reference; ``features``: optional precomputed
-  ``(T, 35)`` float array, row i = motion frame i at the dataset rate;
+  ``(T, 35)`` float array, row i = motion frame i at the dataset rate — the
+  recorded signal ``audio`` of the audio plugin;
   ``phrase_cuts``: music phrase boundaries to segment at.
 - ``human_ref``: ``.npy`` of ``(T, 22, 3)`` (or ``(T, 66)``) world-frame joint
   positions at ``fps`` (default: the motion file's own rate), human time
-  ``offset_s`` at motion frame 0.
+  ``offset_s`` at motion frame 0 — the recorded signal ``human`` of the
+  human_ref plugin.
 
 - ``signals``: recorded signals of plugin modalities by signal name
   (:mod:`omg_core.plugins.signals`): a float ``.npy`` ``(T, channels)`` at
@@ -46,10 +48,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from omg_core.errors import InputFileError, UntrustedFileError
 from omg_core.integrity import file_sha256  # re-exported: one hashing helper
-from omg_core.limits import load_npy, read_bytes
+from omg_core.limits import read_bytes
 from omg_core.data.errors import ClipRejected, SourceError
-from omg_core.data.records import AUDIO_DIM, HUMAN_DIM, AudioRef, TextSpan
-from omg_core.data.validate import check_frame_array
+from omg_core.data.records import AudioRef, TextSpan
+from omg_core.data.signals import SignalFile
 
 __all__ = [
     "SIDECAR_SUFFIX",
@@ -65,6 +67,10 @@ __all__ = [
 ]
 
 SIDECAR_SUFFIX = ".sidecar.json"
+# The sidecar's first fields name two recorded signals by their modality: ``audio.features`` is the signal
+# "audio", ``human_ref`` the signal "human" (read by the plugins' SignalSpecs like any "signals" entry).
+_AUDIO_SIGNAL = "audio"
+_HUMAN_SIGNAL = "human"
 
 
 
@@ -221,10 +227,6 @@ class LoadedSidecar:
     text_spans: tuple[TextSpan, ...] = ()
     phrase_cuts: tuple[int, ...] = ()
     audio: AudioRef | None = None
-    audio_features: np.ndarray | None = None
-    audio_mask: np.ndarray | None = None
-    human: np.ndarray | None = None
-    human_mask: np.ndarray | None = None
     signal_files: dict[str, Any] = field(default_factory=dict)  # name -> data.signals.SignalFile
     files: tuple[Path, ...] = ()
     description: dict[str, Any] | None = None
@@ -235,17 +237,6 @@ def _resolve(base: Path, relative: str, what: str, sidecar: Path) -> Path:
     if not path.is_file():
         raise ClipRejected("broken_link", f"{sidecar}: {what} {relative!r} not found (looked for {path})", column=what)
     return path
-
-
-def _load_npy(path: Path, what: str) -> np.ndarray:
-    try:
-        array = load_npy(path, what)
-    except (InputFileError, UntrustedFileError) as exc:
-        raise ClipRejected("unreadable", f"{path}: {what} is not a readable .npy array ({exc})", column=what) from exc
-    if not isinstance(array, np.ndarray) or not np.issubdtype(array.dtype, np.floating):
-        kind = array.dtype if isinstance(array, np.ndarray) else type(array).__name__
-        raise ClipRejected("bad_array", f"{path}: {what} must be a floating-point array, got {kind}", column=what)
-    return array
 
 
 def load_sidecar(path: Path, *, num_frames: int, fps: float, motion_source_fps: float) -> LoadedSidecar:
@@ -286,57 +277,21 @@ def load_sidecar(path: Path, *, num_frames: int, fps: float, motion_source_fps: 
             audio_path = _resolve(base, audio.path, "audio.path", path)
             files.append(audio_path)
             loaded.audio = AudioRef(str(audio_path), audio.offset_s, audio.sample_rate, file_sha256(audio_path))
-        if audio.features is not None:
+        if audio.features is not None:  # the recorded signal "audio" (precomputed features, the dataset's frames)
             features_path = _resolve(base, audio.features, "audio.features", path)
             files.append(features_path)
-            values = _load_npy(features_path, "audio.features")
-            if values.ndim != 2 or values.shape[1] != AUDIO_DIM:
-                raise ClipRejected(
-                    "bad_array",
-                    f"{features_path}: audio features have shape {tuple(values.shape)}, expected (T, {AUDIO_DIM})",
-                    column="audio.features",
-                )
-            frames = min(values.shape[0], num_frames)
-            padded = np.zeros((num_frames, AUDIO_DIM), dtype=np.float64)
-            padded[:frames] = values[:frames]
-            mask = np.arange(num_frames) < frames
-            loaded.audio_features, loaded.audio_mask = check_frame_array(
-                padded, mask, name="audio.features", dim=AUDIO_DIM, frames=num_frames, source=str(features_path)
-            )
+            loaded.signal_files[_AUDIO_SIGNAL] = SignalFile(features_path)
 
-    if spec.human_ref is not None:
+    if spec.human_ref is not None:  # the recorded signal "human" (world-frame joints at fps)
         human_path = _resolve(base, spec.human_ref.path, "human_ref.path", path)
         files.append(human_path)
-        joints = _load_npy(human_path, "human_ref")
-        if joints.ndim == 3 and joints.shape[1:] == (HUMAN_DIM // 3, 3):
-            joints = joints.reshape(joints.shape[0], HUMAN_DIM)  # (T, 22, 3) -> (T, 66)
-        if joints.ndim != 2 or joints.shape[1] != HUMAN_DIM or joints.shape[0] == 0:
-            raise ClipRejected(
-                "bad_array",
-                f"{human_path}: human reference has shape {tuple(joints.shape)}, expected (T, 22, 3) or (T, 66)",
-                column="human_ref",
-            )
-        if not np.isfinite(joints).all():
-            frame = int(np.flatnonzero(~np.isfinite(joints).all(axis=1))[0])
-            raise ClipRejected(
-                "non_finite", f"{human_path}: human reference: non-finite value at frame {frame}", frame=frame
-            )
-        human_fps = spec.human_ref.fps or motion_source_fps
-        values, mask = resample_frames(joints, human_fps, fps, num_frames, spec.human_ref.offset_s)
-        if not mask.any():
-            raise ClipRejected(
-                "sidecar",
-                f"{human_path}: the human reference ({joints.shape[0]} frames at {human_fps:g} fps, offset "
-                f"{spec.human_ref.offset_s:g} s) does not overlap the motion",
-                column="human_ref",
-            )
-        loaded.human, loaded.human_mask = values.astype(np.float32), mask
-    if spec.signals:
-        from omg_core.data.signals import SignalFile
+        loaded.signal_files[_HUMAN_SIGNAL] = SignalFile(human_path, spec.human_ref.fps, spec.human_ref.offset_s)
 
-        for name, ref in sorted(spec.signals.items()):
-            signal_path = _resolve(base, ref.path, f"signals.{name}.path", path)
-            files.append(signal_path)
-            loaded.signal_files[name] = SignalFile(signal_path, ref.fps, ref.offset_s)
+    for name, ref in sorted(spec.signals.items()):
+        if name in loaded.signal_files:
+            raise ClipRejected("sidecar", f"{path}: field signals.{name}: signal {name!r} is given twice", column=f"signals.{name}")
+        signal_path = _resolve(base, ref.path, f"signals.{name}.path", path)
+        files.append(signal_path)
+        loaded.signal_files[name] = SignalFile(signal_path, ref.fps, ref.offset_s)
     loaded.files = tuple(files)
     return loaded

@@ -122,6 +122,12 @@ def read_signal(
             "non_finite", f"{path}: signal {spec.name!r}: non-finite value at frame {frame}", frame=frame, column=column
         )
     source_fps = where.fps or motion_source_fps
+    if not spec.resample:  # features of the dataset's own frames: row i is frame i
+        count = min(values.shape[0], num_frames)
+        resampled = np.zeros((num_frames, spec.channels), dtype=np.float64)
+        resampled[:count] = values[:count]
+        mask = np.arange(num_frames) < count
+        return StoredSignal(resampled.astype(np.float32), mask)
     resampled, mask = resample_frames(values, source_fps, fps, num_frames, where.offset_s)
     if not mask.any():
         raise ClipRejected(

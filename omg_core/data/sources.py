@@ -199,8 +199,6 @@ class MotionFileSource:
             clip.text_spans = loaded.text_spans
             clip.phrase_cuts = loaded.phrase_cuts
             clip.audio = loaded.audio
-            clip.audio_features, clip.audio_mask = loaded.audio_features, loaded.audio_mask
-            clip.human, clip.human_mask = loaded.human, loaded.human_mask
             clip.files = (path, *loaded.files)
             clip.sidecars = {"path": str(sidecar), **(loaded.description or {})}
             unknown = sorted(set(loaded.signal_files) - set(self.signals))

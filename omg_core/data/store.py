@@ -12,11 +12,10 @@ Layout of ``DATASET/`` (format ``omg-dataset``, version :data:`FORMAT_VERSION`):
     report.json              rejected clips with reasons, non-fatal findings, dropped segments
     shards/qpos-00000.npy    float32 (N, 36)   world-frame qpos (root xyz, quat wxyz, 29 joints)
     shards/world-00000.npy   float32 (N, 125)  world features [p, rot6d, θ, FK links]: canonical-ready
-    shards/audio-00000.npy   float32 (N, 35)   + audio_mask-00000.npy bool (N,)   [only if any clip has audio]
-    shards/human-00000.npy   float32 (N, 66)   + human_mask-00000.npy bool (N,)   [only if any has human_ref]
-    shards/NAME-00000.npy    float32 (N, C)    + NAME_mask-00000.npy bool (N,)    a plugin's recorded signal NAME
-                             (:mod:`omg_core.plugins.signals`), only if any clip has it; the manifest's
-                             ``signals`` entry records its channels, so it reads without the plugin
+    shards/NAME-00000.npy    float32 (N, C)    + NAME_mask-00000.npy bool (N,)    a recorded signal NAME of a
+                             modality (:mod:`omg_core.plugins.signals`), only if any clip has it; the manifest's
+                             ``signals`` entry records its channels, so it reads without the plugin (datasets
+                             built before it: the channels are read from the shard's header)
 
 Clips are stored back to back in a shard (rows ``row .. row + frames``) and
 never straddle two. Shards are plain ``.npy`` files opened with
@@ -50,7 +49,6 @@ import numpy as np
 
 from omg_core._version import __version__
 from omg_core.data.errors import DatasetError, DatasetIncompleteError, DatasetOverwriteError
-from omg_core.data.records import AUDIO_DIM, HUMAN_DIM
 from omg_core.data.validate import BuildReport
 from omg_core.motion.features import FEATURE_DIM
 from omg_core.motion.g1 import QPOS_DIM
@@ -95,14 +93,10 @@ NORMALIZER_FILE = "normalizer.safetensors"
 REPORT_FILE = "report.json"
 SHARDS_DIR = "shards"
 SPLITS: tuple[str, ...] = ("train", "val")
-# kind -> (dtype, channels or None for a per-frame flag)
+# the motion's kinds -> (dtype, channels); every other kind is a recorded signal (float32) or its mask (bool)
 SHARD_KINDS: dict[str, tuple[str, int | None]] = {
     "qpos": ("float32", QPOS_DIM),
     "world": ("float32", FEATURE_DIM),
-    "audio": ("float32", AUDIO_DIM),
-    "audio_mask": ("bool", None),
-    "human": ("float32", HUMAN_DIM),
-    "human_mask": ("bool", None),
 }
 _QUICK_BYTES = 1 << 20
 
@@ -206,9 +200,7 @@ class DatasetStore:
         self.num_shards = int(manifest.get("num_shards", 0))
         self.shard_kinds: tuple[str, ...] = tuple(manifest.get("shard_kinds", ("qpos", "world")))
         # recorded plugin signals: name -> channels (the manifest's record; the values shard kind is the name)
-        self.signals: dict[str, int] = {
-            name: int(record["channels"]) for name, record in sorted(manifest.get("signals", {}).items())
-        }
+        self.signals: dict[str, int] = _signal_channels(Path(root), manifest)
         self._mapped: dict[tuple[str, int], np.ndarray] = {}
         self._normalizer: Normalizer | None = None
 
@@ -364,14 +356,6 @@ class DatasetStore:
         return self.history + self.future
 
     @property
-    def has_audio(self) -> bool:
-        return "audio" in self.shard_kinds
-
-    @property
-    def has_human(self) -> bool:
-        return "human" in self.shard_kinds
-
-    @property
     def normalizer(self) -> Normalizer:
         if self._normalizer is None:
             self._normalizer = Normalizer.load(self.root / NORMALIZER_FILE, num_channels=FEATURE_DIM)
@@ -446,21 +430,12 @@ class DatasetStore:
                 "segments": int((self.segments[:, 3] >= 0).sum()),
                 "windows": int(windows[self.segments[:, 3] >= 0].sum()),
             },
-            "audio": {
-                "clips": sum(1 for c in self.clips if c["modalities"]["audio_frames"] > 0),
-                "frames": int(sum(c["modalities"]["audio_frames"] for c in self.clips)),
-                "references": sum(1 for c in self.clips if c["modalities"]["audio_ref"]),
-            },
-            "human_ref": {
-                "clips": sum(1 for c in self.clips if c["modalities"]["human_frames"] > 0),
-                "frames": int(sum(c["modalities"]["human_frames"] for c in self.clips)),
-            },
         }
         signals = {
             name: {
                 "channels": channels,
-                "clips": sum(1 for c in self.clips if c["modalities"].get("signals", {}).get(name, 0) > 0),
-                "frames": int(sum(c["modalities"].get("signals", {}).get(name, 0) for c in self.clips)),
+                "clips": sum(1 for c in self.clips if clip_signal_frames(c, name) > 0),
+                "frames": int(sum(clip_signal_frames(c, name) for c in self.clips)),
             }
             for name, channels in self.signals.items()
         }
@@ -488,6 +463,40 @@ class DatasetStore:
             "bytes": int(sum(r["size"] for r in self.manifest.get("files", {}).values())),
             "build_options": self.manifest.get("build_options"),
         }
+
+
+def clip_signal_frames(clip: dict[str, Any], name: str) -> int:
+    """Frames of ``clip`` (a ``clips.json`` entry) that carry signal ``name`` (older datasets: ``NAME_frames``)."""
+    flags = clip.get("modalities", {})
+    stored = flags.get("signals", {}).get(name)
+    if isinstance(stored, dict):
+        return int(stored.get("frames", 0))
+    return int(flags.get(f"{name}_frames", 0))
+
+
+def _signal_channels(root: Path, manifest: dict[str, Any]) -> dict[str, int]:
+    """``{signal: channels}`` of a dataset: the manifest's ``signals`` record, else (older datasets) every non-motion
+    shard kind with a ``_mask`` partner, its channels read from the header of its first shard."""
+    recorded = manifest.get("signals")
+    if recorded:
+        return {name: int(record["channels"]) for name, record in sorted(recorded.items())}
+    kinds = list(manifest.get("shard_kinds", ()))
+    out: dict[str, int] = {}
+    for kind in kinds:
+        if kind in SHARD_KINDS or kind.endswith("_mask") or f"{kind}_mask" not in kinds:
+            continue
+        if int(manifest.get("num_shards", 0)) == 0:
+            continue
+        from omg_core.limits import load_npy
+
+        try:
+            array = load_npy(root / shard_name(kind, 0), f"{kind} shard", mmap=True)
+        except (OMGError, OSError) as exc:
+            raise DatasetError(f"{root}: cannot read the {kind!r} shard's header: {exc}") from None
+        if array.ndim != 2:
+            raise DatasetError(f"{root / shard_name(kind, 0)}: expected a (N, C) signal shard, got {array.shape}")
+        out[kind] = int(array.shape[1])
+    return dict(sorted(out.items()))
 
 
 def _kind_layout(kind: str, signals: dict[str, int]) -> tuple[str, int | None]:
@@ -545,25 +554,18 @@ def _verify_file(root: Path, name: str, record: dict[str, Any], *, mode: str) ->
 
 @dataclass
 class ClipArrays:
-    """What one clip stores; ``audio``/``human`` and their masks may be None (zeros, False on disk).
-
-    ``signals`` holds plugin signals as shard kind -> array (``NAME`` (T, C) float32, ``NAME_mask`` (T,) bool);
-    a kind a clip lacks is stored as zeros / False.
-    """
+    """What one clip stores: its motion, and its recorded signals by shard kind (``NAME`` (T, C) float32,
+    ``NAME_mask`` (T,) bool); a signal a clip lacks is stored as zeros / False."""
 
     qpos: np.ndarray  # (T, 36) float32
     world: np.ndarray  # (T, 125) float32
-    audio: np.ndarray | None = None  # (T, 35) float32
-    audio_mask: np.ndarray | None = None  # (T,) bool
-    human: np.ndarray | None = None  # (T, 66) float32
-    human_mask: np.ndarray | None = None  # (T,) bool
     signals: dict[str, np.ndarray] = field(default_factory=dict)
 
     def kind(self, kind: str) -> np.ndarray | None:
         """The array stored as shard kind ``kind`` (None: absent, stored as zeros)."""
-        if kind in self.signals:
-            return self.signals[kind]
-        return getattr(self, kind, None) if kind in SHARD_KINDS else None
+        if kind in SHARD_KINDS:
+            return getattr(self, kind)
+        return self.signals.get(kind)
 
 
 @dataclass
@@ -668,20 +670,23 @@ def write_dataset(
             target.unlink()
 
     stage("shards")
-    has_audio = any(int(c.meta["modalities"]["audio_frames"]) > 0 for c in clips)
-    has_human = any(int(c.meta["modalities"]["human_frames"]) > 0 for c in clips)
-    kinds = (
-        ("qpos", "world")
-        + (("audio", "audio_mask") if has_audio else ())
-        + (("human", "human_mask") if has_human else ())
-    )
+    kinds: tuple[str, ...] = ("qpos", "world")
     manifest = dict(manifest)
     declared = manifest.pop("signals", None) or {}
-    present = sorted({name for c in clips for name in c.meta["modalities"].get("signals", {})})
-    missing = [name for name in present if name not in declared]
-    if missing:
-        raise DatasetError(f"{out}: clips store signal(s) {missing} that the build does not describe")
-    signal_records = {name: declared[name] for name in present}
+    signal_records: dict[str, Any] = {}
+    for c in clips:  # in name order; a signal no installed plugin describes is recorded by its stored width
+        for name, stored in sorted(c.meta["modalities"].get("signals", {}).items()):
+            channels = int(stored["channels"])
+            record = signal_records.setdefault(
+                name, declared.get(name) or {"channels": channels, "dtype": "float32", "description": ""}
+            )
+            if int(record["channels"]) != channels:
+                raise DatasetError(
+                    f"{out}: clip {c.meta['id']} stores signal {name!r} with {channels} channels, other clips or the "
+                    f"signal's modality {record['channels']}"
+                )
+    signal_records = dict(sorted(signal_records.items()))
+    present = list(signal_records)
     signal_channels = {name: int(record["channels"]) for name, record in signal_records.items()}
     kinds += tuple(kind for name in present for kind in (name, f"{name}_mask"))
     placements = _place([int(c.meta["frames"]) for c in clips], shard_frames)
@@ -813,10 +818,6 @@ def subset_dataset(
         return ClipArrays(
             qpos=load("qpos"),
             world=load("world"),
-            audio=load("audio"),
-            audio_mask=load("audio_mask"),
-            human=load("human"),
-            human_mask=load("human_mask"),
             signals={kind: value for kind, value in signals.items() if value is not None},
         )
 

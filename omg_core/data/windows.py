@@ -24,12 +24,11 @@ through ``__getitems__``; pass ``collate_fn=dataset.collate`` (or use
 Batch keys (the trainer's contract): ``history`` [B,10,125], ``future`` [B,60,125]
 (float32, normalized, canonical in the anchor frame), ``qpos`` [B,70,36]
 (world frame), ``anchor_qpos`` [B,36], ``text`` list[str] ("" if none),
-``text_mask`` bool [B], ``audio`` [B,60,35] + ``audio_mask`` bool [B,60] (if
-the dataset has audio features anywhere), ``human_ref`` [B,60,66] canonicalized
-by the same anchor + ``human_ref_mask`` bool [B,60] (if it has human
-references anywhere), every recorded plugin signal ``NAME`` the dataset stores
-(:mod:`omg_core.plugins.signals`) as ``NAME`` [B,60,C] float32 + ``NAME_mask`` bool [B,60] over the
-future frames, as stored, ``clip`` list[str], ``start`` int64 [B] (clip frame of
+``text_mask`` bool [B], every recorded signal ``NAME`` the dataset stores
+(:mod:`omg_core.plugins.signals`; e.g. the audio plugin's ``audio`` [B,60,35],
+the human_ref plugin's world-frame ``human`` joints [B,60,66]) as ``NAME``
+[B,60,C] float32 + ``NAME_mask`` bool [B,60] over the future frames, as stored
+(the modality's ``from_signals`` makes its Condition of them), ``clip`` list[str], ``start`` int64 [B] (clip frame of
 the window's first history frame before clamping: ``s − L`` for future start
 ``s``, so it can precede the segment), ``source`` list[str].
 
@@ -51,7 +50,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, get_worker_info
 
-from omg_core.data.canonical import human_canonicalizer, motion_canonicalizer
+from omg_core.data.canonical import motion_canonicalizer
 from omg_core.data.errors import DatasetError
 from omg_core.data.store import SPLITS, DatasetStore, window_counts
 from omg_core.errors import ConfigError
@@ -273,7 +272,6 @@ class WindowDataset(Dataset):
             self._motion = motion_canonicalizer(self.normalizer.mean, self.normalizer.std)
         else:
             self._motion = motion_canonicalizer()
-        self._human = human_canonicalizer()
 
     # ----------------------------------------------------------------- Dataset API
 
@@ -285,12 +283,9 @@ class WindowDataset(Dataset):
         self.epoch = int(epoch)
 
     @property
-    def has_audio(self) -> bool:
-        return self.store.has_audio
-
-    @property
-    def has_human_ref(self) -> bool:
-        return self.store.has_human
+    def signals(self) -> dict[str, int]:
+        """The recorded signals the batches carry: ``{name: channels}``."""
+        return dict(self.store.signals)
 
     @property
     def sources(self) -> list[str]:
@@ -346,19 +341,6 @@ class WindowDataset(Dataset):
             "text_mask": text_mask,
         }
         future_row = rows[:, history]  # (B,) first future row; the future is never clamped
-        if store.has_audio:
-            batch["audio"] = gather_rows(
-                store, "audio", shard, future_row, future, _empty((size, future, 35), torch.float32)
-            )
-            batch["audio_mask"] = gather_rows(
-                store, "audio_mask", shard, future_row, future, _empty((size, future), torch.bool)
-            )
-        if store.has_human:
-            human = gather_rows(store, "human", shard, future_row, future)  # (B, H, 66) world frame, scratch
-            mask = gather_rows(store, "human_mask", shard, future_row, future, _empty((size, future), torch.bool))
-            canonical = self._human(human, anchor, out=_empty((size, future, human.shape[-1]), torch.float32))
-            batch["human_ref"] = canonical.mul_(mask[..., None])  # zeros where absent
-            batch["human_ref_mask"] = mask
         for name, channels in store.signals.items():  # plugin signals, as stored (the spec's from_signals maps them)
             batch[name] = gather_rows(store, name, shard, future_row, future, _empty((size, future, channels), torch.float32))
             batch[mask_kind(name)] = gather_rows(

@@ -1,4 +1,7 @@
-"""Evaluation: the paper's metrics, the text-motion evaluator, and the ``omg eval`` runner.
+"""Evaluation: the paper's metrics, the text-motion evaluator, the ``omg eval`` runner and its task registry.
+
+Tasks (``omg eval --task NAME``) are registered by plugins (:mod:`omg_core.eval.tasks`); the built-in
+modalities' tasks, and their own metrics (e.g. ``omg_modalities.audio.metrics``), live in their plugins.
 
 ::
 
@@ -25,16 +28,24 @@ _LAZY = {
     "EvaluatorConfig": "omg_core.eval.evaluator",
     "train_evaluator": "omg_core.eval.evaluator",
     "TASK_COLUMNS": "omg_core.eval.report",
+    "EvalTask": "omg_core.eval.tasks",
+    "TaskContext": "omg_core.eval.tasks",
+    "TaskMetrics": "omg_core.eval.tasks",
     "UprightCriteria": "omg_core.eval.rollout",
     "rollout_metrics": "omg_core.eval.rollout",
 }
-_SUBMODULES = ("metrics", "text_metrics", "audio_metrics", "evaluator", "runner", "report", "rollout", "proxy_devices")
+_SUBMODULES = (
+    "metrics", "text_metrics", "evaluator", "runner", "report", "rollout", "proxy_devices", "tasks", "columns"
+)
 
 __all__ = [
     "TASK_COLUMNS",
     "EvalConfig",
     "EvalResult",
+    "EvalTask",
     "EvaluatorConfig",
+    "TaskContext",
+    "TaskMetrics",
     "TextMotionEvaluator",
     "UprightCriteria",
     "rollout_metrics",

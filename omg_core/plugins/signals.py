@@ -74,6 +74,9 @@ class SignalSpec:
     description: what the values are, in which units and frame (shown by ``omg data info``).
     lerobot_column / lerobot_mask_column: the LeRobot v3 frame columns holding the signal (``channels`` floats
         per frame) and its bool validity, if LeRobot datasets carry it.
+    resample: True (default): a file at another rate is linearly resampled to the dataset's; False: the values
+        are features of the dataset's own frames (row i = dataset frame i, e.g. precomputed audio features),
+        never interpolated — a file's rows are taken as they are and a LeRobot root must have the dataset's fps.
     dtype: the stored dtype (float32).
     """
 
@@ -83,6 +86,7 @@ class SignalSpec:
     description: str = ""
     lerobot_column: str | None = None
     lerobot_mask_column: str | None = None
+    resample: bool = True
     dtype: Literal["float32"] = "float32"
 
     @property
@@ -129,6 +133,8 @@ def validate_signal_spec(signal: object, owner: str) -> SignalSpec:
                 f"{owner}: signal {name!r}: frame_shape must be a tuple of positive ints whose product is "
                 f"channels={channels}, got {shape!r}"
             )
+    if not isinstance(signal.resample, bool):
+        raise PluginError(f"{owner}: signal {name!r}: resample must be a bool, got {signal.resample!r}")
     if signal.dtype != "float32":
         raise PluginError(f"{owner}: signal {name!r}: dtype must be 'float32', got {signal.dtype!r}")
     for field_name in ("lerobot_column", "lerobot_mask_column"):

@@ -123,8 +123,11 @@ def sampling_quality(
     future = qpos_windows[:, history_len:]
     seconds = future.shape[1] / pipe.fps
     robot = pipe.robot
-    texts = batch.get("text")
-    uses_text = "text" in pipe.modalities and texts is not None
+    # raw per-window inputs the batch holds under a modality's name (its captions for a text modality)
+    raw_inputs = {name: batch[name] for name in pipe.modalities if isinstance(batch.get(name), list)}
+
+    def inputs_of(i: int) -> dict[str, Any]:
+        return {name: values[i] for name, values in raw_inputs.items() if values[i]}
 
     def bodies(qpos: np.ndarray) -> np.ndarray:
         return robot.fk(torch.as_tensor(qpos, dtype=torch.float64)).numpy()
@@ -146,10 +149,10 @@ def sampling_quality(
         pipe.generate(
             history=qpos_windows[0, :history_len], seconds=seconds, seed=0, sampler=setting.sampler,
             acceleration=setting.acceleration, guidance=setting.guidance,
-            **({"text": texts[0]} if uses_text else {}),
+            **inputs_of(0),
         )
         for i in range(len(chosen)):
-            inputs = {"text": texts[i]} if uses_text else {}
+            inputs = inputs_of(i)
             motion = pipe.generate(
                 history=qpos_windows[i, :history_len],
                 seconds=seconds,

@@ -1,7 +1,9 @@
 """From a dataset batch dict to the model's ``{name: Condition}`` (plus the clean target).
 
 The batch contract (``omg_core.data.WindowDataset``): ``history`` [B,L,125] and
-``future`` [B,H,125] normalized features, and per modality ``NAME`` either
+``future`` [B,H,125] normalized features, the recorded signals a modality declares
+(``SIGNAL`` [B,H,C] + ``SIGNAL_mask`` [B,H], turned into its Condition by the spec's
+``from_signals``), and per modality ``NAME`` either
 
 - a **tensor** (already-preprocessed frame features, e.g. ``audio`` [B,H,35],
   ``human_ref`` [B,H,66]) with an optional bool ``NAME_mask`` [B,H] or [B]:
@@ -117,6 +119,11 @@ class ConditionBuilder:
             conditions[name] = self.modality(name, batch, size).to(device)
         return conditions, future
 
+    def provides(self, name: str, batch: Mapping[str, Any]) -> bool:
+        """Whether ``batch`` carries modality ``name``: its own key, or every recorded signal its spec declares."""
+        signals = {signal.name for signal in self.model.spec(name).signals}
+        return name in batch or bool(signals) and signals <= set(batch)
+
     def derives(self, name: str) -> bool:
         """Whether modality ``name`` is derived from the motion when a batch lacks it (its spec has ``from_motion``)."""
         return derives_from_motion(self.model.spec(name))
@@ -124,7 +131,10 @@ class ConditionBuilder:
     def modality(self, name: str, batch: Mapping[str, Any], size: int) -> Condition:
         """The batched Condition of modality ``name`` (derived from the motion, or null, when the batch lacks it)."""
         spec, config = self.model.spec(name), self.model.modality_configs[name]
-        if spec.signals and all(signal.name in batch for signal in spec.signals):
+        signals = {signal.name for signal in spec.signals}
+        # the stored signals, unless the batch carries this modality's own input under its name (a signal may
+        # share the modality's name: then the batch key is the signal)
+        if signals and signals <= set(batch) and (name in signals or name not in batch):
             return self._from_signals(name, batch, size)
         value = batch.get(name)
         mask = batch.get(mask_key(name))

@@ -966,7 +966,9 @@ class Trainer:
         if self.batch_transform is not None:
             batch = self.batch_transform(batch)
         # a modality whose spec implements from_motion is derived from the window's qpos (ConditionBuilder)
-        missing = [name for name in self.model.modality_names if name not in batch and not self.builder.derives(name)]
+        missing = [
+            name for name in self.model.modality_names if not self.builder.provides(name, batch) and not self.builder.derives(name)
+        ]
         target = self._finetune_info.get("modality")
         if target in missing:
             raise ConfigError(

@@ -7,7 +7,7 @@ each clip's whole audio (a steadier tempo than 2 s give), then cut to the window
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -30,21 +30,13 @@ class AudioTask(EvalTask):
         Column("pfc", "PFC", "lower"),
     )
 
-    def eligible(self, batch: Mapping[str, Any]) -> np.ndarray:
-        if "audio_mask" not in batch:
-            return np.zeros(len(batch["clip"]), dtype=bool)
-        return batch["audio_mask"].numpy().all(axis=1)
-
-    def inputs(self, sample: Any, context: TaskContext, future_qpos: np.ndarray) -> dict[str, Any]:
-        first, end = context.future_frames(sample)
-        features = np.asarray(context.dataset.store.clip_array("audio", sample.clip)[first:end], dtype=np.float32)
-        return {"audio": features}  # (H, 35) precomputed features
+    # which windows qualify and the inputs (the stored (H, 35) features) are EvalTask's defaults for a signal
 
     def prepare(self, context: TaskContext) -> list[np.ndarray]:
         return music_beats_per_window(context.dataset, context.samples, context.config.music_beats)
 
     def metrics(self, motions: np.ndarray, context: TaskContext, state: list[np.ndarray]) -> TaskMetrics:
-        from omg_core.eval.audio_metrics import audio_metrics
+        from omg_modalities.audio.metrics import audio_metrics
 
         config = context.config
         result = audio_metrics(
@@ -64,7 +56,7 @@ class AudioTask(EvalTask):
 
 def music_beats_per_window(dataset: Any, samples: Sequence[Any], method: str) -> list[np.ndarray]:
     """Each window's music beats (s from the window's first future frame), tracked over its clip's whole audio."""
-    from omg_core.eval.audio_metrics import music_beats
+    from omg_modalities.audio.metrics import music_beats
 
     store = dataset.store
     fps, history, horizon = store.fps, store.history, store.future

@@ -36,6 +36,7 @@ from torch import Tensor, nn
 
 from omg_core.model.adapters import FiLMAdapter, FrameEmbedder, PerLayerFiLMAdapter
 from omg_core.model.conditioning import Condition
+from omg_core.plugins.signals import SignalSpec
 from omg_core.plugins.spec import ConditionError, ModalityConfig, ModalitySpec, OfficialKeys
 from omg_modalities.audio.features import (
     FEATURE_DIM,
@@ -212,6 +213,18 @@ class AudioSpec(ModalitySpec):
     interface = "frame"
     config_class = AudioConfig
     cli_help = "Music or speech file (WAV/OGG/FLAC...)"
+    # Precomputed features of the dataset's own frames: a sidecar's audio.features, <clip>.audio.npy, or the
+    # OMG-Data LeRobot column (never interpolated: a feature row describes a motion frame).
+    signals = (
+        SignalSpec(
+            "audio",
+            FEATURE_DIM,
+            description="the paper's 35-D audio features per motion frame",
+            lerobot_column="omg.audio.feature",
+            lerobot_mask_column="omg.condition.has_audio",
+            resample=False,
+        ),
+    )
 
     def input_dim(self, config: AudioConfig) -> int:
         return FEATURE_DIM

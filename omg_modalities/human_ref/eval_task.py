@@ -8,7 +8,6 @@ tracker's errors against the target motion.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -38,13 +37,7 @@ class HumanRefTask(EvalTask):
             *FAILURE_COLUMNS,
         ]
 
-    def eligible(self, batch: Mapping[str, Any]) -> np.ndarray:
-        if "human_ref_mask" not in batch:
-            return np.zeros(len(batch["clip"]), dtype=bool)
-        return batch["human_ref_mask"].numpy().all(axis=1)
-
     def inputs(self, sample: Any, context: TaskContext, future_qpos: np.ndarray) -> dict[str, Any]:
-        first, end = context.future_frames(sample)
-        horizon = end - first
-        joints = np.asarray(context.dataset.store.clip_array("human", sample.clip)[first:end], dtype=np.float64)
-        return {"human_ref": {"joints": joints.reshape(horizon, -1, 3), "fps": context.fps}}  # (H, 66) -> (H, 22, 3)
+        joints, _ = context.signal(sample, "human")  # (H, 66) world frame, the stored signal
+        joints = joints.astype(np.float64).reshape(joints.shape[0], -1, 3)  # (H, 66) -> (H, 22, 3)
+        return {"human_ref": {"joints": joints, "fps": context.fps}}

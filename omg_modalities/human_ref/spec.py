@@ -11,6 +11,7 @@ from torch import nn
 
 from omg_core.model.adapters import AdaLNAdapter, FiLMAdapter, FrameEmbedder, PerLayerFiLMAdapter
 from omg_core.model.conditioning import Condition
+from omg_core.plugins.signals import SignalSpec
 from omg_core.plugins.spec import ConditionError, ModalitySpec, OfficialKeys
 from omg_modalities.human_ref.canonical import FEATURE_DIM, human_anchor_qpos, human_ref_features
 from omg_modalities.human_ref.config import HumanRefConfig
@@ -86,6 +87,26 @@ class HumanRefSpec(ModalitySpec):
     config_class = HumanRefConfig
     cli_help = "Human reference joints (.npy/.npz); placed at the robot (align_to_anchor) at every plan"
     cli_options = (("fps", "Frame rate of a --human-ref .npy file"),)
+    # World-frame joints recorded with the motion: a sidecar's human_ref entry, <clip>.human.npy, or the
+    # OMG-Data LeRobot column; from_signals makes them canonical by each window's anchor.
+    signals = (
+        SignalSpec(
+            "human",
+            FEATURE_DIM,
+            frame_shape=(FEATURE_DIM // 3, 3),
+            description="22 world-frame human joints (SMPL order, m), z up",
+            lerobot_column="omg.humanref.motion",
+            lerobot_mask_column="omg.condition.has_humanref",
+        ),
+    )
+
+    def from_signals(self, signals: Mapping[str, Condition], window: Any, config: HumanRefConfig) -> Condition:
+        stored = signals["human"]  # value [B,H,66] world-frame joints, mask [B,H]
+        if window is None:
+            raise ConditionError("human_ref: the stored joints are world-frame; the batch needs qpos/anchor_qpos")
+        joints = stored.value.reshape(stored.value.shape[:2] + (FEATURE_DIM // 3, 3))  # [B,H,66] -> [B,H,22,3]
+        features = human_ref_features(joints, window.anchor_qpos.to(joints.dtype))  # [B,H,66] canonical
+        return Condition(value=features * stored.mask[..., None], mask=stored.mask)  # zeros where absent
 
     def from_cli(self, value: str) -> dict[str, Any]:
         return self.from_cli_options(value, {})

@@ -2,8 +2,9 @@
 
 Paper app/exp_details, "Audio-to-Motion Metrics". Everything here works on G1
 motion (qpos36 -> FK) and on audio given either as a waveform or as the
-paper's precomputed 35-D features; ``omg_core`` does not depend on the audio
-plugin, so the onset analysis is implemented here.
+paper's precomputed 35-D features. They belong to the audio plugin: its
+``omg eval --task audio`` (:mod:`omg_modalities.audio.eval_task`) composes them
+with the core's shared columns.
 
 **Music beats.** An *onset envelope* at the motion frame rate is the
 log-band spectral flux, ``o_i = mean_b max(0, L_b[i] − L_b[i−1])`` with
