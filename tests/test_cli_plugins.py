@@ -88,6 +88,7 @@ def test_json_lists_in_process_modalities(monkeypatch):
         "guidance_scale": 2.0,
         "config": {"kind": "constant", "dropout": 0.25, "guidance_scale": 2.0, "solo_guidance_scale": None, "dim": 3,
                    "encoder_dim": 16},
+        "signals": [],
     }
     assert (tag["name"], tag["interface"], tag["input_dim"], tag["dropout"], tag["guidance_scale"]) == (
         "tag",

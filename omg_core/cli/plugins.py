@@ -41,6 +41,7 @@ def plugin_listing() -> list[dict[str, Any]]:
                     "dropout": config.dropout,
                     "guidance_scale": config.guidance_scale,
                     "config": config.model_dump(mode="json"),
+                    "signals": [{"name": signal.name, **signal.describe()} for signal in spec.signals],
                 }
             )
         entry["modalities"] = modalities
@@ -99,6 +100,12 @@ def _print_tables(listing: list[dict[str, Any]]) -> None:
     trackers = Table(title="Trackers", title_justify="left")
     for column in ("Tracker", "Plugin", "Package"):
         trackers.add_column(column, overflow="fold")
+    tasks = Table(title="Eval tasks (omg eval --task NAME)", title_justify="left")
+    for column in ("Task", "Plugin", "Package"):
+        tasks.add_column(column, overflow="fold")
+    signals = Table(title="Recorded signals (omg data build)", title_justify="left")
+    for column in ("Signal", "Channels", "Modality", "Package"):
+        signals.add_column(column, overflow="fold", justify="right" if column == "Channels" else "left")
     not_loaded: list[str] = []
 
     for entry in listing:
@@ -120,10 +127,14 @@ def _print_tables(listing: list[dict[str, Any]]) -> None:
                 plugin,
                 package,
             )
+            for signal in modality["signals"]:
+                signals.add_row(escape(signal["name"]), str(signal["channels"]), escape(modality["name"]), package)
         for tracker in entry["trackers"]:
             trackers.add_row(escape(tracker), plugin, package)
+        for task in entry["eval_tasks"]:
+            tasks.add_row(escape(task), plugin, package)
 
-    for table in (modalities, trackers):
+    for table in (modalities, signals, tasks, trackers):
         if table.row_count:
             console.print(table)
     if not modalities.row_count:

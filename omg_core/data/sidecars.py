@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from omg_core.errors import InputFileError, UntrustedFileError
+from omg_core.errors import InputFileError
 from omg_core.integrity import file_sha256  # re-exported: one hashing helper
 from omg_core.limits import read_bytes
 from omg_core.data.errors import ClipRejected, SourceError
