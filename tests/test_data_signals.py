@@ -100,3 +100,45 @@ def test_signal_file_problems_are_named(imu, tmp_path, g1_moves_dir):
 
     with pytest.raises(ClipRejected, match=r"signal 'imu': non-finite value at frame 7"):
         reader.load(item)
+
+
+class _LeRobotImuSpec(imu_plugin.ImuSpec):
+    """The test IMU, read from a LeRobot column of its own."""
+
+    signals = (imu_plugin.SignalSpec("imu", 6, lerobot_column="observation.wrist_imu", lerobot_mask_column="imu.valid"),)
+
+
+class _LeRobotImuPlugin:
+    @imu_plugin.hookimpl
+    def omg_register_modalities(self, register):
+        register(_LeRobotImuSpec())
+
+
+def test_a_plugin_signal_comes_from_its_lerobot_column(tmp_path, g1_moves_dir):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from test_data_lerobot import _fixed, write_lerobot
+
+    from omg_core.motion.io import load_motion
+
+    qpos = load_motion(g1_moves_dir / "B_HandsUp.csv", fps=60.0).qpos  # a 60 FPS episode, built at 30 FPS
+    readings = imu_plugin.derived_imu(qpos, 60.0)
+    valid = np.arange(len(qpos)) < 200
+    root = write_lerobot(tmp_path / "root", [{"qpos": qpos, "tasks": [""] * len(qpos), "dataset": "g1", "source_id": "a"}],
+                         fps=60)
+    data = root / "data" / "chunk-000" / "file-000.parquet"
+    official = ["omg.audio.feature", "omg.condition.has_audio", "omg.humanref.motion", "omg.condition.has_humanref"]
+    table = pq.read_table(data).drop_columns(official).append_column("observation.wrist_imu", _fixed(readings, 6))
+    pq.write_table(table.append_column("imu.valid", pa.array(valid)), data)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    for column in official:
+        info["features"].pop(column, None)
+    info["features"]["observation.wrist_imu"] = {"dtype": "float32", "shape": [6], "names": None}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+
+    with registered_plugin(_LeRobotImuPlugin(), name="imu-lerobot-test"):
+        store = DatasetStore.open(build_dataset([root], tmp_path / "ds", BuildOptions(val_fraction=0.0)).path)
+    assert store.signals == {"imu": 6}
+    stored, mask = store.clip_array("imu", 0), store.clip_array("imu_mask", 0)
+    assert mask[:100].all() and not mask[100:].any()  # 200 valid rows at 60 FPS: 100 frames at 30 FPS
+    np.testing.assert_allclose(stored[:100], readings[:200:2], rtol=1e-5, atol=1e-5)  # frame k = row 2k
