@@ -9,7 +9,8 @@ t = 0)::
       "text": [{"start": 0.0, "end": 3.2, "captions": ["a karate front kick"]}],
       "audio": {"path": "song.ogg", "offset_s": 12.5, "sample_rate": 22050,
                 "features": "clip.audio.npy", "phrase_cuts": [4.0, 8.0]},
-      "human_ref": {"path": "clip.human.npy", "fps": 60.0, "offset_s": 0.0}
+      "human_ref": {"path": "clip.human.npy", "fps": 60.0, "offset_s": 0.0},
+      "signals": {"imu": {"path": "clip.imu.npy", "fps": 100.0, "offset_s": 0.0}}
     }
 
 - ``group``: the clip whose train/val split this clip shares (a clip name
@@ -18,11 +19,18 @@ t = 0)::
 - ``text``: annotation spans (``caption`` may replace ``captions`` for one).
 - ``audio.path`` / ``offset_s``: the audio file and the audio time at motion
   frame 0 — stored as a reference; ``features``: optional precomputed
-  ``(T, 35)`` float array, row i = motion frame i at the dataset rate;
+  ``(T, 35)`` float array, row i = motion frame i at the dataset rate — the
+  recorded signal ``audio`` of the audio plugin;
   ``phrase_cuts``: music phrase boundaries to segment at.
 - ``human_ref``: ``.npy`` of ``(T, 22, 3)`` (or ``(T, 66)``) world-frame joint
   positions at ``fps`` (default: the motion file's own rate), human time
-  ``offset_s`` at motion frame 0.
+  ``offset_s`` at motion frame 0 — the recorded signal ``human`` of the
+  human_ref plugin.
+
+- ``signals``: recorded signals of plugin modalities by signal name
+  (:mod:`omg_core.plugins.signals`): a float ``.npy`` ``(T, channels)`` at
+  ``fps`` (default: the motion file's rate), signal time ``offset_s`` at motion
+  frame 0. Without an entry, ``<clip>.<signal>.npy`` next to the motion file is used.
 
 A sidecar that is malformed or names a missing file ("broken link") rejects
 its clip, with the reason in the build report.
@@ -31,25 +39,26 @@ its clip, with the reason in the build report.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from omg_core.errors import InputFileError, UntrustedFileError
+from omg_core.errors import InputFileError
 from omg_core.integrity import file_sha256  # re-exported: one hashing helper
-from omg_core.limits import load_npy, read_bytes
+from omg_core.limits import read_bytes
 from omg_core.data.errors import ClipRejected, SourceError
-from omg_core.data.records import AUDIO_DIM, HUMAN_DIM, AudioRef, TextSpan
-from omg_core.data.validate import check_frame_array
+from omg_core.data.records import AudioRef, TextSpan
+from omg_core.data.signals import SignalFile, resample_frames
 
 __all__ = [
     "SIDECAR_SUFFIX",
     "CaptionEntry",
     "ClipSidecar",
     "LoadedSidecar",
+    "SignalRef",
     "file_sha256",
     "load_sidecar",
     "read_captions_file",
@@ -58,6 +67,10 @@ __all__ = [
 ]
 
 SIDECAR_SUFFIX = ".sidecar.json"
+# The sidecar's first fields name two recorded signals by their modality: ``audio.features`` is the signal
+# "audio", ``human_ref`` the signal "human" (read by the plugins' SignalSpecs like any "signals" entry).
+_AUDIO_SIGNAL = "audio"
+_HUMAN_SIGNAL = "human"
 
 
 
@@ -157,6 +170,16 @@ class _HumanRefSpec(BaseModel):
     offset_s: float = 0.0
 
 
+class SignalRef(BaseModel):
+    """A recorded signal of a plugin modality: ``"signals": {"imu": {"path": "clip.imu.npy", "fps": 100}}``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    path: str = Field(min_length=1, max_length=4096)
+    fps: float | None = Field(None, gt=0.0, le=100_000.0, description="Rate of the file (default: the motion file's).")
+    offset_s: float = Field(0.0, description="Signal time at motion frame 0.")
+
+
 class ClipSidecar(BaseModel):
     """The schema of ``<clip>.sidecar.json``."""
 
@@ -166,32 +189,12 @@ class ClipSidecar(BaseModel):
     text: list[_TextSpanSpec] = Field(default_factory=list)
     audio: _AudioSpec | None = None
     human_ref: _HumanRefSpec | None = None
+    signals: dict[str, SignalRef] = Field(default_factory=dict, max_length=256)
 
 
 def sidecar_path(motion_path: Path) -> Path:
     """``dir/clip.csv`` -> ``dir/clip.sidecar.json``."""
     return motion_path.with_name(motion_path.stem + SIDECAR_SUFFIX)
-
-
-def resample_frames(
-    values: np.ndarray, source_fps: float, target_fps: float, num_frames: int, offset_s: float = 0.0
-) -> tuple[np.ndarray, np.ndarray]:
-    """Frame-aligned values ``(T_src, D)`` sampled at motion frames ``k / target_fps + offset_s``, k < num_frames.
-
-    Linear interpolation between source frames; motion frames outside the
-    source's time range get zeros and mask False. Returns ((num_frames, D) float64, (num_frames,) bool).
-    """
-    source = np.asarray(values, dtype=np.float64)
-    position = (np.arange(num_frames, dtype=np.float64) / target_fps + offset_s) * source_fps  # source frame index
-    last = source.shape[0] - 1
-    mask = (position >= -1e-9) & (position <= last + 1e-9)
-    position = np.clip(position, 0.0, max(last, 0))
-    lower = np.floor(position).astype(np.int64)
-    upper = np.minimum(lower + 1, last)
-    frac = (position - lower)[:, None]
-    out = source[lower] * (1.0 - frac) + source[upper] * frac
-    out[~mask] = 0.0
-    return out, mask
 
 
 @dataclass
@@ -203,10 +206,7 @@ class LoadedSidecar:
     text_spans: tuple[TextSpan, ...] = ()
     phrase_cuts: tuple[int, ...] = ()
     audio: AudioRef | None = None
-    audio_features: np.ndarray | None = None
-    audio_mask: np.ndarray | None = None
-    human: np.ndarray | None = None
-    human_mask: np.ndarray | None = None
+    signal_files: dict[str, Any] = field(default_factory=dict)  # name -> data.signals.SignalFile
     files: tuple[Path, ...] = ()
     description: dict[str, Any] | None = None
 
@@ -216,17 +216,6 @@ def _resolve(base: Path, relative: str, what: str, sidecar: Path) -> Path:
     if not path.is_file():
         raise ClipRejected("broken_link", f"{sidecar}: {what} {relative!r} not found (looked for {path})", column=what)
     return path
-
-
-def _load_npy(path: Path, what: str) -> np.ndarray:
-    try:
-        array = load_npy(path, what)
-    except (InputFileError, UntrustedFileError) as exc:
-        raise ClipRejected("unreadable", f"{path}: {what} is not a readable .npy array ({exc})", column=what) from exc
-    if not isinstance(array, np.ndarray) or not np.issubdtype(array.dtype, np.floating):
-        kind = array.dtype if isinstance(array, np.ndarray) else type(array).__name__
-        raise ClipRejected("bad_array", f"{path}: {what} must be a floating-point array, got {kind}", column=what)
-    return array
 
 
 def load_sidecar(path: Path, *, num_frames: int, fps: float, motion_source_fps: float) -> LoadedSidecar:
@@ -267,50 +256,21 @@ def load_sidecar(path: Path, *, num_frames: int, fps: float, motion_source_fps: 
             audio_path = _resolve(base, audio.path, "audio.path", path)
             files.append(audio_path)
             loaded.audio = AudioRef(str(audio_path), audio.offset_s, audio.sample_rate, file_sha256(audio_path))
-        if audio.features is not None:
+        if audio.features is not None:  # the recorded signal "audio" (precomputed features, the dataset's frames)
             features_path = _resolve(base, audio.features, "audio.features", path)
             files.append(features_path)
-            values = _load_npy(features_path, "audio.features")
-            if values.ndim != 2 or values.shape[1] != AUDIO_DIM:
-                raise ClipRejected(
-                    "bad_array",
-                    f"{features_path}: audio features have shape {tuple(values.shape)}, expected (T, {AUDIO_DIM})",
-                    column="audio.features",
-                )
-            frames = min(values.shape[0], num_frames)
-            padded = np.zeros((num_frames, AUDIO_DIM), dtype=np.float64)
-            padded[:frames] = values[:frames]
-            mask = np.arange(num_frames) < frames
-            loaded.audio_features, loaded.audio_mask = check_frame_array(
-                padded, mask, name="audio.features", dim=AUDIO_DIM, frames=num_frames, source=str(features_path)
-            )
+            loaded.signal_files[_AUDIO_SIGNAL] = SignalFile(features_path)
 
-    if spec.human_ref is not None:
+    if spec.human_ref is not None:  # the recorded signal "human" (world-frame joints at fps)
         human_path = _resolve(base, spec.human_ref.path, "human_ref.path", path)
         files.append(human_path)
-        joints = _load_npy(human_path, "human_ref")
-        if joints.ndim == 3 and joints.shape[1:] == (HUMAN_DIM // 3, 3):
-            joints = joints.reshape(joints.shape[0], HUMAN_DIM)  # (T, 22, 3) -> (T, 66)
-        if joints.ndim != 2 or joints.shape[1] != HUMAN_DIM or joints.shape[0] == 0:
-            raise ClipRejected(
-                "bad_array",
-                f"{human_path}: human reference has shape {tuple(joints.shape)}, expected (T, 22, 3) or (T, 66)",
-                column="human_ref",
-            )
-        if not np.isfinite(joints).all():
-            frame = int(np.flatnonzero(~np.isfinite(joints).all(axis=1))[0])
-            raise ClipRejected(
-                "non_finite", f"{human_path}: human reference: non-finite value at frame {frame}", frame=frame
-            )
-        human_fps = spec.human_ref.fps or motion_source_fps
-        values, mask = resample_frames(joints, human_fps, fps, num_frames, spec.human_ref.offset_s)
-        if not mask.any():
-            raise ClipRejected(
-                "sidecar",
-                f"{human_path}: the human reference ({joints.shape[0]} frames at {human_fps:g} fps, offset "
-                f"{spec.human_ref.offset_s:g} s) does not overlap the motion",
-                column="human_ref",
-            )
-        loaded.human, loaded.human_mask = values.astype(np.float32), mask
+        loaded.signal_files[_HUMAN_SIGNAL] = SignalFile(human_path, spec.human_ref.fps, spec.human_ref.offset_s)
+
+    for name, ref in sorted(spec.signals.items()):
+        if name in loaded.signal_files:
+            raise ClipRejected("sidecar", f"{path}: field signals.{name}: signal {name!r} is given twice", column=f"signals.{name}")
+        signal_path = _resolve(base, ref.path, f"signals.{name}.path", path)
+        files.append(signal_path)
+        loaded.signal_files[name] = SignalFile(signal_path, ref.fps, ref.offset_s)
     loaded.files = tuple(files)
     return loaded
