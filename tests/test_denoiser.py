@@ -169,7 +169,7 @@ def test_save_load_round_trip_identical_outputs(plugin, tmp_path):
 
 def test_half_precision_storage_halves_the_file_and_loads_as_fp32(plugin, tmp_path):
     torch.manual_seed(0)
-    model = _trained_like(OMGDenoiser("tiny", ["constant", "tag"]))
+    model = _trained_like(OMGDenoiser("tiny", resolve_modalities(["constant", "tag"])))
     full = save_pretrained(model, tmp_path / "fp32")
     half = save_pretrained(model, tmp_path / "fp16", weights_dtype="float16")
     size = {path: (path / "model.safetensors").stat().st_size for path in (full, half)}
