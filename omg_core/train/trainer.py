@@ -31,273 +31,62 @@ one is used, with a notice.
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 import os
-import shutil
 import time
-from collections.abc import Callable, Iterator, Mapping
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
+from torch.utils.data import Dataset
 
 from omg_core.conditioning import HISTORY_KEY, Condition, drop
 from omg_core.diffusion.loss import x0_mse
 from omg_core.diffusion.schedule import CosineSchedule
-from omg_core.errors import CheckpointError, ConfigError, OMGError, ResumeMismatchError
-from omg_core.fileio import atomic_write
+from omg_core.errors import ConfigError
 from omg_core.locking import DirectoryLock
 from omg_core.model.denoiser import OMGDenoiser
-from omg_core.model.pretrained import (
-    CONFIG_NAME,
-    MODALITY_DIR,
-    MODEL_WEIGHTS_NAME,
-    NORMALIZER_NAME,
-    save_pretrained,
-)
 from omg_core.motion.normalizer import Normalizer
 from omg_core.plugins.manager import resolve_modalities
 from omg_core.train.batching import ConditionBuilder, FeatureRenormalizer
-from omg_core.train.checkpointing import (
-    TrainingCheckpoint,
-    capture_rng_state,
-    latest_checkpoint,
-    load_latest_good_checkpoint,
-    prune_checkpoints,
-    remove_stale_partials,
-    restore_rng_state,
-    save_training_checkpoint,
-)
+from omg_core.train.checkpointing import TrainingCheckpoint
 from omg_core.train.config import TrainConfig
+from omg_core.train.data_stream import (
+    _base_dataset,
+    _BatchStream,
+    _default_collate,
+    _mixed_seed,
+    open_datasets,
+    step_generators,
+)
 from omg_core.train.distributed import DistributedContext
 from omg_core.train.ema import EMA
 from omg_core.train.precision import autocast, use_fp32_attention
+from omg_core.train.reporting import ReportingMixin, _MetricsLog
+from omg_core.train.result import TrainingError, TrainResult
+from omg_core.train.run_dir import (  # the layout names, re-exported where they were defined
+    EXPORT_LINKS,  # noqa: F401
+    FINAL_DIR,
+    METRICS_NAME,  # noqa: F401
+    TENSORBOARD_DIR,  # noqa: F401
+    TRAIN_CONFIG_NAME,  # noqa: F401
+    RunDirectoryMixin,
+)
 from omg_core.train.schedule import WarmupCosineSchedule
 
 __all__ = ["TrainResult", "Trainer", "TrainingError", "open_datasets", "step_generators"]
 
 logger = logging.getLogger("omg.train")
 
-TRAIN_CONFIG_NAME = "train_config.json"
-METRICS_NAME = "metrics.jsonl"
-FINAL_DIR = "final"
-TENSORBOARD_DIR = "tensorboard"
-EXPORT_LINKS = (CONFIG_NAME, MODEL_WEIGHTS_NAME, NORMALIZER_NAME, MODALITY_DIR)
 # Streams of the per-step generators (mixed into their seeds).
 _TRAIN_STREAM, _VAL_STREAM, _PROBE_STREAM = 0, 1, 2
-# Config fields that may differ when resuming (they do not change what a step computes).
-_RESUMABLE_CHANGES = ("steps", "logging", "checkpoint", "validation", "device", "num_threads", "data.num_workers")
 
 BatchTransform = Callable[[dict[str, Any]], dict[str, Any]]
-
-
-class TrainingError(OMGError):
-    """Training cannot go on (non-finite loss, empty data, inconsistent resume)."""
-
-
-@dataclass
-class TrainResult:
-    """What a finished :meth:`Trainer.fit` reports (also ``omg train --json``)."""
-
-    run_dir: str
-    export_dir: str
-    steps: int
-    epochs: float
-    samples: int
-    seconds: float
-    samples_per_second: float
-    final_loss: float | None
-    val_loss: float | None = None
-    val_loss_null: float | None = None
-    resumed_from: int | None = None
-    world_size: int = 1
-    trainable_parameters: int = 0
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-# --------------------------------------------------------------------------- randomness
-
-
-def _mixed_seed(*parts: int) -> int:
-    words = np.random.SeedSequence([int(part) & 0xFFFFFFFFFFFFFFFF for part in parts]).generate_state(2, np.uint32)
-    return (int(words[0]) << 31) ^ int(words[1])  # < 2**63, a valid manual_seed
-
-
-def step_generators(seed: int, stream: int, step: int, micro: int, device: torch.device) -> tuple[torch.Generator, torch.Generator]:
-    """(CPU generator, device generator) for one micro-step; the same pair on every rank and after resume."""
-    value = _mixed_seed(seed, stream, step, micro)
-    cpu = torch.Generator().manual_seed(value)
-    if device.type == "cpu":
-        return cpu, cpu
-    return cpu, torch.Generator(device=device).manual_seed(value)
-
-
-# --------------------------------------------------------------------------- data
-
-
-def _base_dataset(dataset: Dataset) -> Dataset:
-    while isinstance(dataset, Subset):
-        dataset = dataset.dataset
-    return dataset
-
-
-def open_datasets(config: TrainConfig) -> tuple[Dataset, Dataset | None]:
-    """The train (fraction applied) and val WindowDatasets of ``config.data``."""
-    from omg_core.data import WindowDataset, fraction_subset
-
-    if config.data.path is None:
-        raise ConfigError("no training data: set data.path (omg train --data DATASET)")
-    train = WindowDataset(config.data.path, split=config.data.train_split, caption_seed=config.data.caption_seed)
-    if config.data.fraction < 1.0:
-        indices = fraction_subset(train, config.data.fraction, config.data.fraction_seed)
-        if len(indices) == 0:
-            raise ConfigError(f"{config.data.path}: data.fraction {config.data.fraction} keeps no training slice")
-        train = Subset(train, indices.tolist())
-    val = None
-    if config.data.val_split is not None:
-        val = WindowDataset(config.data.path, split=config.data.val_split, caption_seed=config.data.caption_seed)
-        if len(val) == 0:
-            logger.warning("%s: the %s split has no windows; validation is off", config.data.path, config.data.val_split)
-            val = None
-    return train, val
-
-
-class _BatchStream:
-    """Micro-batches of one rank, epoch after epoch, from a given (epoch, micro-batch) position."""
-
-    def __init__(
-        self,
-        dataset: Dataset,
-        *,
-        batch_size: int,
-        ctx: DistributedContext,
-        seed: int,
-        collate: Callable[[Any], Any],
-        num_workers: int,
-        epoch: int = 0,
-        position: int = 0,
-    ) -> None:
-        self.dataset = dataset
-        self.batch_size = batch_size
-        self.ctx = ctx
-        self.seed = seed
-        self.collate = collate
-        self.num_workers = num_workers
-        self.epoch = epoch
-        self.position = position
-        self.sampler = DistributedSampler(
-            dataset, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True, seed=seed, drop_last=True
-        )
-        self.batches_per_epoch = len(self.sampler) // batch_size
-        if self.batches_per_epoch == 0:
-            raise TrainingError(
-                f"the training data has {len(dataset)} windows, fewer than one global micro-batch "
-                f"({batch_size} x {ctx.world_size} processes); lower batch_size or add data"
-            )
-        if position > self.batches_per_epoch:
-            raise TrainingError(f"data position {position} is past the epoch's {self.batches_per_epoch} batches")
-
-    def __iter__(self) -> Iterator[dict[str, Any]]:
-        base = _base_dataset(self.dataset)
-        while True:
-            self.sampler.set_epoch(self.epoch)
-            if hasattr(base, "set_epoch"):
-                base.set_epoch(self.epoch)
-            indices = list(self.sampler)
-            batches = [
-                indices[k * self.batch_size : (k + 1) * self.batch_size] for k in range(self.position, self.batches_per_epoch)
-            ]
-            if batches:
-                loader = DataLoader(
-                    self.dataset,
-                    batch_sampler=batches,
-                    collate_fn=self.collate,
-                    num_workers=self.num_workers,
-                    generator=torch.Generator().manual_seed(_mixed_seed(self.seed, self.epoch)),
-                    pin_memory=self.ctx.device.type == "cuda",
-                )
-                for batch in loader:
-                    self.position += 1
-                    yield batch
-            self.epoch += 1
-            self.position = 0
-
-
-def _default_collate(dataset: Dataset) -> Callable[[Any], Any]:
-    collate = getattr(_base_dataset(dataset), "collate", None)
-    if callable(collate):
-        return collate
-    from torch.utils.data import default_collate
-
-    return default_collate
-
-
-# --------------------------------------------------------------------------- metrics
-
-
-class _MetricsLog:
-    """RUN/metrics.jsonl (rank 0) plus TensorBoard scalars when available."""
-
-    def __init__(self, run_dir: Path, enabled: bool, tensorboard: bool | None) -> None:
-        self.path = run_dir / METRICS_NAME
-        self.enabled = enabled
-        self._handle = None
-        self._writer = None
-        if not enabled:
-            return
-        if tensorboard is not False:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError:
-                if tensorboard:
-                    raise ConfigError("logging.tensorboard is true but the `tensorboard` package is not installed")
-            else:
-                self._writer = SummaryWriter(str(run_dir / TENSORBOARD_DIR))
-
-    def truncate_after(self, step: int) -> None:
-        """Keep the records of steps <= ``step`` (a killed run may have logged past its last checkpoint)."""
-        if not self.enabled or not self.path.exists():
-            return
-        kept = []
-        for line in self.path.read_text(encoding="utf-8").splitlines():
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # the partial last line of a killed run
-            if isinstance(record, dict) and int(record.get("step", 0)) <= step:
-                kept.append(line)
-        with atomic_write(self.path) as handle:
-            handle.write("".join(line + "\n" for line in kept).encode("utf-8"))
-
-    def write(self, record: dict[str, Any]) -> None:
-        if not self.enabled:
-            return
-        if self._handle is None:
-            self._handle = self.path.open("a", encoding="utf-8")
-        self._handle.write(json.dumps(record, allow_nan=True) + "\n")
-        self._handle.flush()
-        if self._writer is not None:
-            prefix = record.get("type", "train")
-            for key, value in record.items():
-                if key not in ("type", "step") and isinstance(value, (int, float)) and not isinstance(value, bool):
-                    self._writer.add_scalar(f"{prefix}/{key}", value, record.get("step", 0))
-
-    def close(self) -> None:
-        if self._handle is not None:
-            self._handle.close()
-            self._handle = None
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
 
 
 # --------------------------------------------------------------------------- trainer
@@ -316,7 +105,7 @@ class _Progress:
     val: dict[str, float] = field(default_factory=dict)
 
 
-class Trainer:
+class Trainer(RunDirectoryMixin, ReportingMixin):
     """Trains an :class:`OMGDenoiser` as ``config`` says, writing the run directory ``run_dir``.
 
     Args:
@@ -447,112 +236,6 @@ class Trainer:
         self.metrics = _MetricsLog(self.run_dir, self.ctx.is_main, config.logging.tensorboard)
         self.fingerprint = self._fingerprint()
         self._resume_from = self._check_run_dir()
-
-    # ----------------------------------------------------------------- helpers
-
-    @property
-    def console(self) -> Any:
-        if self._console is None:
-            from rich.console import Console
-
-            self._console = Console(stderr=True)
-        return self._console
-
-    def notice(self, message: str) -> None:
-        logger.info(message)
-        if self.ctx.is_main:
-            self.console.print(f"[dim]omg train:[/] {message}", highlight=False)
-
-    def _check_run_dir(self) -> Path | None:
-        """Check RUN before anything is written; returns the checkpoint to resume from (None: fresh)."""
-        previous = self.run_dir / TRAIN_CONFIG_NAME
-        checkpoint = latest_checkpoint(self.run_dir) if self.run_dir.is_dir() else None
-        exported = (self.run_dir / FINAL_DIR / CONFIG_NAME).exists()
-        # A run that stopped before its first checkpoint left nothing to keep: it may start afresh.
-        if not self.resume and (checkpoint is not None or exported):
-            raise ConfigError(
-                f"{self.run_dir}: already holds a training run; pass --resume to continue it or choose another --out"
-            )
-        if self.resume and checkpoint is not None and previous.exists():
-            try:
-                saved = json.loads(previous.read_text(encoding="utf-8"))
-            except (OSError, json.JSONDecodeError) as exc:
-                raise CheckpointError(f"{previous}: unreadable ({exc})") from exc
-            self._check_resumable(saved)
-        return checkpoint
-
-    def _prepare_run_dir(self) -> int | None:
-        """Lock RUN, create it and record the config; returns the step to resume from (None: fresh)."""
-        self.ctx.barrier()  # every rank has looked at RUN before rank 0 writes to it
-        if self.ctx.is_main:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            self._lock.acquire()  # a second `omg train --out RUN` stops here; released however this one ends
-            self._resume_from = self._check_run_dir()  # again, under the lock: another run may have written RUN
-            remove_stale_partials(self.run_dir)
-            if self.resume and self._resume_from is not None:
-                self._checkpoint = load_latest_good_checkpoint(self.run_dir, notice=self.notice)
-            with atomic_write(self.run_dir / TRAIN_CONFIG_NAME) as handle:
-                handle.write((self.config.to_json() + "\n").encode("utf-8"))
-        self.ctx.barrier()
-        if not self.ctx.is_main and self.resume and self._resume_from is not None:
-            self._checkpoint = load_latest_good_checkpoint(self.run_dir)  # rank 0 moved damaged ones aside
-        if self.resume and self._checkpoint is None:
-            self.notice(f"{self.run_dir}: no checkpoint to resume from; starting from step 0")
-        return None if self._checkpoint is None else self._checkpoint.step
-
-    def _fingerprint(self) -> dict[str, Any]:
-        """What the run trains on: the dataset's digest and the modalities with their plugins' versions."""
-        from omg_core.plugins import modality_provider
-
-        store = getattr(_base_dataset(self.train_dataset), "store", None)
-        fingerprint = getattr(store, "fingerprint", None)
-        modalities = {}
-        for name in sorted(self.model.modality_names):
-            info = modality_provider(name)
-            modalities[name] = {"plugin": info.package or info.name, "version": info.version}
-        return {"dataset": fingerprint() if callable(fingerprint) else None, "modalities": modalities}
-
-    def _check_fingerprint(self, saved: Mapping[str, Any] | None, path: Path) -> None:
-        if not saved:
-            return  # a checkpoint from before fingerprints: nothing to compare
-        differences = []
-        if saved.get("dataset") is not None and self.fingerprint["dataset"] is not None:
-            if saved["dataset"] != self.fingerprint["dataset"]:
-                differences.append(
-                    f"the dataset changed (manifest digest {str(saved['dataset'])[:12]}... -> "
-                    f"{str(self.fingerprint['dataset'])[:12]}...)"
-                )
-        if saved.get("modalities") != self.fingerprint["modalities"]:
-            differences.append(f"modalities {saved.get('modalities')} -> {self.fingerprint['modalities']}")
-        if not differences:
-            return
-        if not self.force_resume:
-            raise ResumeMismatchError(
-                f"{path}: --resume on other data than the run started with: " + "; ".join(differences)
-                + ". Use a new --out, or --force-resume to continue anyway (recorded in metrics.jsonl)"
-            )
-        self.notice("--force-resume: continuing although " + "; ".join(differences))
-        self.metrics.write({"type": "force_resume", "step": int(self._checkpoint.step if self._checkpoint else 0),
-                            "differences": differences})
-
-    def _check_resumable(self, saved: Mapping[str, Any]) -> None:
-        current = json.loads(self.config.to_json())
-        differences = []
-
-        def compare(a: Any, b: Any, prefix: str) -> None:
-            if isinstance(a, dict) and isinstance(b, dict):
-                for key in sorted(set(a) | set(b)):
-                    compare(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else key)
-            elif a != b and not any(prefix == item or prefix.startswith(item + ".") for item in _RESUMABLE_CHANGES):
-                differences.append(f"{prefix}: {a!r} -> {b!r}")
-
-        compare(dict(saved), current, "")
-        if differences:
-            raise ConfigError(
-                f"{self.run_dir}: --resume with a config that changes what the run computes: "
-                + "; ".join(differences[:10])
-                + f" (only {', '.join(_RESUMABLE_CHANGES)} may change)"
-            )
 
     def _wrap_ddp(self, probe_batch: dict[str, Any]) -> None:
         if not self.ctx.is_distributed:
@@ -738,105 +421,6 @@ class Trainer:
             result["loss_null"] = float(totals[1]) / count
         return result
 
-    # ----------------------------------------------------------------- checkpoints
-
-    def _state(self, step: int, stream: _BatchStream, window: dict[str, float], samples: int) -> dict[str, Any]:
-        payload = json.dumps(capture_rng_state()).encode("utf-8")
-        gathered = self.ctx.gather_bytes(payload)
-        return {
-            "data": {
-                "epoch": stream.epoch,
-                "position": stream.position,
-                "batches_per_epoch": stream.batches_per_epoch,
-                "global_micro_batch": self.config.batch_size * self.ctx.world_size,
-                "samples": samples,
-            },
-            "world_size": self.ctx.world_size,
-            "lr_schedule": self.lr_schedule.state_dict(),
-            "ema_updates": self.ema.num_updates if self.ema is not None else None,
-            "log_window": window,
-            "rng": [json.loads(item) for item in gathered] if gathered is not None else [],
-            "train_config": json.loads(self.config.to_json()),
-            "fingerprint": self.fingerprint,
-        }
-
-    def save_checkpoint(self, step: int, stream: _BatchStream, window: dict[str, float], samples: int) -> Path | None:
-        state = self._state(step, stream, window, samples)  # collective: every rank takes part
-        path = None
-        if self.ctx.is_main:
-            path = save_training_checkpoint(
-                self.run_dir,
-                step,
-                model=self.model,
-                optimizer_state=self.optimizer.state_dict(),
-                state=state,
-                normalizer=self.normalizer,
-                ema_tensors=self.ema.state_tensors() if self.ema is not None else None,
-                fps=self.fps,
-                metadata={"training_step": step},
-            )
-            prune_checkpoints(self.run_dir, self.config.checkpoint.keep_last)
-        self.ctx.barrier()
-        return path
-
-    def _restore(self, step: int) -> dict[str, Any]:
-        checkpoint = self._checkpoint
-        if checkpoint is None:
-            raise CheckpointError(f"{self.run_dir}: the checkpoint of step {step} disappeared")
-        path = checkpoint.path
-        self._check_fingerprint(checkpoint.state.get("fingerprint"), path)
-        from omg_core.model.pretrained import load_pretrained
-
-        saved_model, _, _ = load_pretrained(checkpoint.model_dir)
-        try:
-            self.model.load_state_dict(saved_model.state_dict(), strict=True)
-        except RuntimeError as exc:
-            raise CheckpointError(f"{checkpoint.model_dir}: does not fit this run's model ({exc})") from exc
-        try:
-            self.optimizer.load_state_dict(checkpoint.optimizer_state_dict())
-        except (ValueError, KeyError) as exc:
-            raise CheckpointError(f"{path}: optimizer state does not fit this run's parameters ({exc})") from exc
-        if self.ema is not None:
-            if checkpoint.ema_tensors is None:
-                raise CheckpointError(f"{path}: EMA is enabled but the checkpoint has no EMA state")
-            self.ema.load_state(checkpoint.ema_tensors, checkpoint.state.get("ema_updates") or 0)
-        changes = self.lr_schedule.check_state(checkpoint.state["lr_schedule"])
-        if changes:
-            self.notice("resuming with a different LR schedule: " + "; ".join(changes))
-        rng = checkpoint.state["rng"]
-        if checkpoint.state.get("world_size") == self.ctx.world_size and len(rng) == self.ctx.world_size:
-            restore_rng_state(rng[self.ctx.rank])
-        else:
-            self.notice(
-                f"checkpoint was written by {checkpoint.state.get('world_size')} process(es), this run has "
-                f"{self.ctx.world_size}: global RNG states are re-seeded (per-step noise is unaffected)"
-            )
-        data = checkpoint.state["data"]
-        if data["global_micro_batch"] != self.config.batch_size * self.ctx.world_size:
-            raise CheckpointError(
-                f"{path}: saved with a global micro-batch of {data['global_micro_batch']}, this run has "
-                f"{self.config.batch_size} x {self.ctx.world_size}; keep batch_size x processes unchanged to resume"
-            )
-        return checkpoint.state
-
-    # ----------------------------------------------------------------- export
-
-    def export(self, metadata: dict[str, Any]) -> Path:
-        """Write RUN/final (EMA weights when EMA is on) and the top-level links to it; rank 0 only."""
-        target = self.run_dir / FINAL_DIR
-        context = self.ema.applied(self.model) if self.ema is not None else contextlib.nullcontext()
-        with context:
-            save_pretrained(
-                self.model,
-                target,
-                normalizer=self.normalizer,
-                fps=self.fps,
-                metadata=metadata,
-                sampling_profile=self._sampling_profile,
-            )
-        _link_export(self.run_dir, target)
-        return target
-
     # ----------------------------------------------------------------- loop
 
     def fit(self) -> TrainResult:
@@ -996,57 +580,3 @@ class Trainer:
         self._finetune_info["step0_max_abs_change"] = value
         self.metrics.write({"type": "finetune", "step": 0, "modality": name, "step0_max_abs_change": value})
         self.notice(f"added modality {name!r}: the base model's output changed by at most {value:.3g} at step 0")
-
-    def _progress_bar(self, step: int) -> tuple[Any, Any] | None:
-        """(rich Progress, task) on rank 0 when enabled (default: on an interactive terminal)."""
-        if not self.ctx.is_main:
-            return None
-        enabled = self.config.logging.progress
-        if enabled is None:
-            enabled = bool(self.console.is_terminal)
-        if not enabled:
-            return None
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        bar = Progress(
-            TextColumn("[bold]train"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.2e}"),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            console=self.console,
-        )
-        bar.start()
-        return bar, bar.add_task("train", total=self.config.steps, completed=step, loss=float("nan"), lr=0.0)
-
-
-def _link_export(run_dir: Path, final: Path) -> None:
-    """RUN/config.json etc. -> final/... (relative links, each swapped in atomically; copies without symlinks)."""
-    for name in EXPORT_LINKS:
-        link = run_dir / name
-        source = Path(FINAL_DIR) / name
-        if link.is_symlink() and os.readlink(link) == str(source):
-            continue
-        if link.is_dir() and not link.is_symlink():
-            shutil.rmtree(link)
-        temp = run_dir / f".{name}.link-{os.getpid()}"
-        try:
-            temp.unlink(missing_ok=True)
-            temp.symlink_to(source, target_is_directory=name == MODALITY_DIR)
-            os.replace(temp, link)
-        except OSError:  # e.g. Windows without the symlink privilege: copy (not atomic)
-            temp.unlink(missing_ok=True)
-            if link.is_symlink() or link.is_file():
-                link.unlink()
-            if (final / name).is_dir():
-                shutil.copytree(final / name, link)
-            elif (final / name).exists():
-                shutil.copy2(final / name, link)
