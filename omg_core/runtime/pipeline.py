@@ -32,7 +32,6 @@ import math
 import os
 import time
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,10 +40,9 @@ import torch
 
 from omg_core import limits
 from omg_core._version import __version__
-from omg_core.conditioning import HISTORY_KEY, Condition
-from omg_core.diffusion.guidance import DEFAULT_GUIDANCE_SCALE, Guidance, ModalityGuidanceConfig
-from omg_core.diffusion.samplers import SamplerConfig, make_scheduler, sampler_config
-from omg_core.diffusion.sampling import clip_x0 as clamp_to_range
+from omg_core.conditioning import HISTORY_KEY
+from omg_core.diffusion.guidance import Guidance
+from omg_core.diffusion.samplers import SamplerConfig, sampler_config
 from omg_core.errors import CheckpointError, ConfigError, MotionFormatError
 from omg_core.model.denoiser import OMGDenoiser
 from omg_core.model.pretrained import CheckpointConfig
@@ -55,17 +53,25 @@ from omg_core.motion.normalizer import Normalizer
 from omg_core.motion.qpos import unit_root_qpos
 from omg_core.plugins.manager import UnknownModalityError, get_modality
 from omg_core.runtime.acceleration import AccelerationConfig, GuidedSampler
+from omg_core.runtime.guidance_request import (  # re-exported: they were defined here
+    GuidanceSpec,
+    _guidance_request,
+    _parse_guidance_text,  # noqa: F401 - omg_core.cli.generate reads it from here
+    resolve_guidance,
+)
+from omg_core.runtime.loading import load_checkpoint
+from omg_core.runtime.options import (
+    _check_clip_x0,
+    _check_ensemble_decay,
+    _check_initial_noise,
+    _check_seam_blend,
+    _json_decay,
+    check_seed,
+)
+from omg_core.runtime.planning import DataRangeProjection, stream_chunks
 from omg_core.runtime.profiles import PROFILES, SamplingProfile, sampling_profile
 from omg_core.runtime.results import GeneratedMotion  # re-exported: what OMG.generate returns
-from omg_core.runtime.streaming import (
-    PlanContext,
-    StreamChunk,
-    Timeline,
-    blend_plan_start,
-    describe_input,
-    ensemble_plans,
-    window_condition,
-)
+from omg_core.runtime.streaming import StreamChunk, Timeline, describe_input
 
 if TYPE_CHECKING:
     from omg_core.runtime.export import OnnxDenoiser
@@ -84,256 +90,12 @@ __all__ = [
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "assets" / "models" / "default"
 """Where the small model shipped inside the package lives (``OMG.from_pretrained()`` loads it)."""
 
-GuidanceSpec = Guidance | float | int | str | Mapping[str, float] | None
-
 DEFAULT_SEAM_BLEND_FRAMES = PROFILES["omg"].seam_blend_frames
 """Frames over which a plan's jump away from its history fades out (:func:`blend_plan_start`)."""
 
 
 DEFAULT_ENSEMBLE_DECAY = PROFILES["omg"].ensemble_decay
 """Weight decay per replan of overlapping plans' frames (:func:`ensemble_plans`); inf: the newest plan only."""
-
-
-def _check_ensemble_decay(decay: Any) -> float:
-    if isinstance(decay, bool) or not isinstance(decay, (int, float)) or not decay >= 0:
-        raise ConfigError(f"ensemble_decay must be a number >= 0 (inf: the newest plan only), got {decay!r}")
-    return float(decay)
-
-
-class DataRangeProjection:
-    """Keeps every denoising step's x0 prediction inside the training data (``clip_x0``).
-
-    Each normalized channel is clamped to the data's range (:meth:`Normalizer.normalized_range`) and the
-    root's 6D rotation is put back on the rotations (:func:`features.orthonormalize_root_rotation`), in
-    ``rounds`` alternations ending on a valid rotation. The clamp alone is not enough: decoding
-    normalizes the 6D rows, and clamped but short ones decode into tilts no training frame has.
-    """
-
-    def __init__(self, normalizer: Normalizer, rounds: int = 3) -> None:
-        if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
-            raise ConfigError(f"DataRangeProjection: rounds must be a positive int, got {rounds!r}")
-        self.range = normalizer.normalized_range()  # raises without low / high
-        self.normalizer = normalizer
-        self.rounds = rounds
-
-    def __call__(self, x0: torch.Tensor) -> torch.Tensor:
-        """[B,H,125] normalized x0 -> the same, projected."""
-        for _ in range(self.rounds):
-            clamped = self.normalizer.denormalize(clamp_to_range(x0, self.range))
-            x0 = self.normalizer.normalize(features.orthonormalize_root_rotation(clamped))
-        return x0
-
-
-def _check_clip_x0(clip: Any, normalizer: Normalizer) -> bool:
-    """``clip_x0`` resolved: None is on exactly when the normalizer knows its data's range."""
-    if clip is None:
-        return normalizer.has_range
-    if not isinstance(clip, bool):
-        raise ConfigError(f"clip_x0 must be True, False or None (on when the normalizer has a data range), got {clip!r}")
-    if clip and not normalizer.has_range:
-        raise ConfigError(
-            "clip_x0=True: this checkpoint's normalizer has no data range (low/high), so there is nothing to clip "
-            "to; a normalizer computed by `omg data build` has one (docs/formats.md, normalizer.safetensors)"
-        )
-    return clip
-
-
-def _check_initial_noise(noise: Any, horizon: int, feature_dim: int) -> np.ndarray | None:
-    """(plans, H, F) float32 starting noise, or None."""
-    if noise is None:
-        return None
-    if isinstance(noise, torch.Tensor):
-        noise = noise.detach().cpu().numpy()
-    array = np.asarray(noise, dtype=np.float32)
-    if array.ndim != 3 or array.shape[1:] != (horizon, feature_dim) or not np.isfinite(array).all():
-        raise ConfigError(
-            f"initial_noise: expected finite (plans, {horizon}, {feature_dim}) starting noise, got {array.shape}"
-        )
-    return array
-
-
-def _json_decay(decay: float) -> float | str:
-    return decay if math.isfinite(decay) else "inf"
-
-
-def _check_seam_blend(frames: Any) -> int:
-    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
-        raise ConfigError(f"seam_blend_frames must be an int >= 0 (0: no blending), got {frames!r}")
-    return frames
-
-
-@dataclass
-class _Plan:
-    qpos: np.ndarray  # (H, 36) float64 world frame
-    features: np.ndarray  # (H, 125) raw canonical
-    features_normalized: np.ndarray  # (H, 125)
-    conditions: list[str]
-    guidance: Guidance
-    stats: dict[str, Any]
-    seconds: float
-
-
-# --------------------------------------------------------------------------- guidance
-
-
-def _check_scale(value: float, where: str) -> float:
-    """A user's guidance scale: finite and >= 0 (a negative scale would steer *away* from the condition)."""
-    value = float(value)
-    if not math.isfinite(value):
-        raise ConfigError(f"guidance: {where} must be finite, got {value}")
-    if value < 0:
-        raise ConfigError(
-            f"guidance: {where} is {value:g}; scales must be >= 0 (0: the condition is ignored, 1: plain "
-            "conditional sampling, above 1: stronger guidance)"
-        )
-    return value
-
-
-def check_seed(seed: Any) -> int:
-    """A sampling seed: an int in 0 .. 2**64-1 (what a torch generator accepts)."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise ConfigError(f"seed must be an integer, got {seed!r}")
-    if not 0 <= int(seed) < 2**64:
-        raise ConfigError(f"seed {seed} is out of range: it must be in 0 .. 2**64-1")
-    return int(seed)
-
-
-def _parse_guidance_text(text: str) -> float | dict[str, float]:
-    """``"2.5"`` -> 2.5; ``"text=3,audio=1.5"`` -> {"text": 3.0, "audio": 1.5}."""
-    text = text.strip()
-    if not text:
-        raise ConfigError("guidance: empty string; give a scale (2.5) or name=scale pairs (text=3,audio=1.5)")
-    if "=" not in text:
-        try:
-            value = float(text)
-        except ValueError:
-            raise ConfigError(f"guidance: {text!r} is neither a number nor name=scale pairs") from None
-        return _check_scale(value, "the scale")
-    scales: dict[str, float] = {}
-    for part in text.split(","):
-        name, sep, value = part.partition("=")
-        name = name.strip()
-        if not sep or not name:
-            raise ConfigError(f"guidance: {part!r} in {text!r} is not name=scale (e.g. text=3,audio=1.5)")
-        if name in scales:
-            raise ConfigError(f"guidance: {name!r} is given twice in {text!r}")
-        try:
-            scales[name] = float(value)
-        except ValueError:
-            raise ConfigError(f"guidance: the scale of {name!r} in {text!r} is not a number: {value!r}") from None
-        _check_scale(scales[name], f"the scale of {name!r}")
-    return scales
-
-
-def resolve_guidance(
-    spec: GuidanceSpec,
-    present: list[str],
-    default_scales: Mapping[str, float],
-    *,
-    known: list[str] | None = None,
-    recommended: Mapping[str, float] | None = None,
-    lone_modality_global: bool = True,
-    solo_scales: Mapping[str, float] | None = None,
-) -> Guidance:
-    """The :class:`Guidance` for a plan whose conditions are ``present``.
-
-    spec: None -> the paper's defaults: no CFG without modalities, one global scale for a
-        single modality (its ``solo_scales`` entry, e.g. human_ref 2.0, else 2.5),
-        per-modality scales (each modality's configured default, e.g. text 3.0 + audio 1.5)
-        for several; ``recommended`` scales (the checkpoint's ``recommended_guidance``)
-        replace both for the modalities they name;
-        a number -> one global scale;
-        ``{name: scale}`` or ``"text=3,audio=1.5"`` -> per-modality branches (scales
-        for modalities absent from this plan are ignored, the others fall back to
-        their recommended or configured defaults); a :class:`Guidance` as is.
-    known: modality names that may appear in a mapping (default: any).
-    lone_modality_global: False (the official profile): a lone modality without a scale is guided by
-        its configured per-modality scale, as the official release does, not by the global 2.5.
-    solo_scales: per modality, the global scale of a plan it conditions alone (the model's modality
-        configs' ``solo_guidance_scale``; None: the registered plugins' default configs); modalities
-        without one get :data:`DEFAULT_GUIDANCE_SCALE`.
-    """
-    recommended = dict(recommended or {})
-    solo = dict(solo_scales) if solo_scales is not None else _registered_solo_scales(present)
-    if isinstance(spec, str):
-        spec = _parse_guidance_text(spec)
-    if isinstance(spec, Guidance):
-        config = spec.config
-        if isinstance(config, ModalityGuidanceConfig):
-            return Guidance.per_modality(
-                {k: v for k, v in config.scales.items() if k in present},
-                {**default_scales, **recommended, **config.default_scales},
-            )
-        return spec
-    if spec is None:
-        if not present:
-            return Guidance.none()
-        if len(present) == 1 and lone_modality_global:
-            lone = present[0]
-            return Guidance.global_scale(recommended.get(lone, solo.get(lone, DEFAULT_GUIDANCE_SCALE)))
-        return Guidance.from_modality_defaults({**default_scales, **recommended})
-    if isinstance(spec, bool):
-        raise ConfigError(f"guidance: expected a number, a {{modality: scale}} mapping or a Guidance, got {spec!r}")
-    if isinstance(spec, (int, float)):
-        _check_scale(spec, "the scale")
-        return Guidance.global_scale(float(spec)) if present else Guidance.none()
-    if isinstance(spec, Mapping):
-        if known is not None:
-            unknown = [name for name in spec if name not in known]
-            if unknown:
-                raise ConfigError(
-                    f"guidance names {', '.join(map(repr, unknown))}, which {'is' if len(unknown) == 1 else 'are'} "
-                    f"not a modality of this model (it has: {', '.join(known) or 'none'})"
-                )
-        for name, value in spec.items():
-            _check_scale(value, f"the scale of {name!r}")
-        return Guidance.per_modality(
-            {k: float(v) for k, v in spec.items() if k in present}, {**default_scales, **recommended}
-        )
-    raise ConfigError(
-        f"guidance: expected None, a number, a {{modality: scale}} mapping, 'text=3,audio=1.5' or a Guidance, "
-        f"got {type(spec).__name__}"
-    )
-
-
-def _registered_solo_scales(names: list[str]) -> dict[str, float]:
-    """``solo_guidance_scale`` of the registered default config of each of ``names`` that sets one."""
-    scales = {}
-    for name in names:
-        try:
-            scale = get_modality(name).default_config().solo_guidance_scale
-        except Exception:  # not a registered modality (a test spec, a broken plugin): the paper's 2.5
-            continue
-        if scale is not None:
-            scales[name] = float(scale)
-    return scales
-
-
-def _guidance_request(spec: GuidanceSpec) -> Any:
-    if isinstance(spec, Guidance):
-        return spec.to_dict()
-    if isinstance(spec, str):
-        return _parse_guidance_text(spec)
-    if isinstance(spec, Mapping):
-        return {str(k): float(v) for k, v in spec.items()}
-    return spec
-
-
-# --------------------------------------------------------------------------- the pipeline
-
-
-def _parse_dtype(dtype: torch.dtype | str | None) -> str:
-    if dtype is None:
-        return "fp32"
-    aliases = {"fp32": "fp32", "float32": "fp32", "float": "fp32", "bf16": "bf16", "bfloat16": "bf16"}
-    if isinstance(dtype, torch.dtype):
-        if dtype == torch.float32:
-            return "fp32"
-        if dtype == torch.bfloat16:
-            return "bf16"
-    elif isinstance(dtype, str) and dtype.lower() in aliases:
-        return aliases[dtype.lower()]
-    raise ConfigError(f"dtype: expected torch.float32 or torch.bfloat16 ('fp32' / 'bf16'), got {dtype!r}")
 
 
 class OMG:
@@ -430,8 +192,6 @@ class OMG:
             :class:`~omg_core.diffusion.samplers.SamplerConfig`; None: the sampling profile's).
         acceleration: default :meth:`AccelerationConfig.auto` (the backend measured on this machine, once).
         """
-        from omg_core.model.pretrained import load_pretrained
-
         if path_or_hub_id is None:
             if not DEFAULT_MODEL_DIR.is_dir():
                 raise CheckpointError(
@@ -439,29 +199,14 @@ class OMG:
                     "e.g. OMG.from_pretrained('runs/demo') (train one with `omg train`)"
                 )
             path_or_hub_id = DEFAULT_MODEL_DIR
-        from omg_core.devices import parse_device
-
-        device = parse_device(device)  # a bad --device is a one-line error before any loading
-        if str(path_or_hub_id).endswith(".ckpt"):
-            from omg_core.official.cache import imported_checkpoint_dir
-
-            path_or_hub_id = imported_checkpoint_dir(path_or_hub_id, **dict(import_options or {}))
-        elif import_options:
-            raise ConfigError("import_options apply to an official .ckpt file only")
-        model, normalizer, config = load_pretrained(path_or_hub_id, device=device)
-        if normalizer is None:
-            raise CheckpointError(
-                f"{path_or_hub_id}: the checkpoint has no normalizer.safetensors; generation needs the feature "
-                "statistics the model was trained with (save_pretrained(..., normalizer=...))"
-            )
-        acceleration = acceleration if acceleration is not None else AccelerationConfig.auto()
-        if dtype is not None:
-            # An explicit dtype is a choice of the PyTorch backend's precision: auto does not override it.
-            update: dict[str, Any] = {"precision": _parse_dtype(dtype)}
-            if acceleration.backend == "auto":
-                update["backend"] = "torch"
-            acceleration = acceleration.model_copy(update=update)
-        g1 = robot if isinstance(robot, G1) or robot is None else G1.load(robot)
+        model, normalizer, config, path_or_hub_id, acceleration, g1 = load_checkpoint(
+            path_or_hub_id,
+            device=device,
+            dtype=dtype,
+            acceleration=acceleration,
+            robot=robot,
+            import_options=import_options,
+        )
         return cls(
             model,
             normalizer,
@@ -612,94 +357,6 @@ class OMG:
                     f"{where}: {name!r} is not a modality of this model (it has: {', '.join(have) or 'none'}){hint}"
                 )
 
-    def _plan(
-        self,
-        history_qpos: np.ndarray,
-        timeline: Timeline,
-        *,
-        start_frame: int,
-        chunk_index: int,
-        generator: torch.Generator,
-        sampler: SamplerConfig,
-        guidance: GuidanceSpec,
-        acceleration: AccelerationConfig | None,
-        seam_blend_frames: int,
-        clip_x0: bool,
-        initial_noise: Any = None,
-    ) -> _Plan:
-        begin = time.perf_counter()
-        fps, horizon = self.fps, self.horizon
-        anchor = history_qpos[-1]
-        conditions: dict[str, Condition] = {
-            HISTORY_KEY: Condition(self.encode_history(history_qpos), torch.ones(1, dtype=torch.bool))
-        }
-
-        def plan_context(offset_s: float) -> PlanContext:
-            return PlanContext(
-                chunk_index=chunk_index,
-                start_frame=start_frame,
-                time_s=start_frame / fps,
-                offset_s=offset_s,
-                fps=fps,
-                horizon=horizon,
-                anchor_qpos=anchor.copy(),
-                history_qpos=history_qpos.copy(),
-            )
-
-        for name in timeline.modalities:
-            spec = get_modality(name)
-            condition = window_condition(
-                spec,
-                self.model.modality_configs[name],
-                timeline.segments_of(name),
-                window_start=start_frame,
-                horizon=horizon,
-                fps=fps,
-                context=plan_context,
-            )
-            if condition is not None:
-                conditions[name] = condition
-        present = [name for name in conditions if name != HISTORY_KEY]
-        resolved = resolve_guidance(
-            guidance,
-            present,
-            self.default_guidance_scales(),
-            known=self.modalities,
-            recommended=self.recommended_guidance,
-            lone_modality_global=self.profile.lone_modality_global,
-            solo_scales=self.solo_guidance_scales(),
-        )
-        shape = (1, horizon, self.model.config.feature_dim)
-        x_T = None if initial_noise is None else torch.as_tensor(initial_noise, dtype=torch.float32).reshape(shape)
-        result = self.sampler(acceleration).sample(
-            conditions,
-            guidance=resolved,
-            num_inference_steps=sampler.steps,
-            generator=generator,
-            x_T=x_T,
-            scheduler=make_scheduler(sampler, profile_spacing=self.profile.timestep_spacing),
-            x0_projection=self._x0_projection if clip_x0 else None,
-            guidance_interval=sampler.guidance_interval,
-        )
-        if self.profile.discard_step_noise and x_T is None:
-            for _ in range(sampler.steps - 1):  # the release's sampler draws (and, at eta = 0, discards) one per step
-                torch.randn(shape, generator=generator)
-        x0 = result.x0[0]  # [1,H,F] -> [H,F] normalized
-        raw = self.normalizer.denormalize(x0).double().cpu()
-        if seam_blend_frames:
-            raw = blend_plan_start(raw, self.history_features(history_qpos), seam_blend_frames)
-            x0 = self.normalizer.normalize(raw.to(device=x0.device, dtype=x0.dtype))
-        qpos = features.decode(raw, torch.from_numpy(anchor)).numpy()  # (H, 36) world frame
-        return _Plan(
-            qpos=qpos,
-            features=raw.numpy(),
-            features_normalized=x0.cpu().numpy(),
-            conditions=present,
-            guidance=resolved,
-            stats=result.stats.to_dict(),
-            seconds=time.perf_counter() - begin,
-        )
-
     # ------------------------------------------------------------------ streaming
 
     def stream(
@@ -773,7 +430,8 @@ class OMG:
         if total_frames is not None and total_frames < 1:
             raise ConfigError(f"seconds={end_s!r}: must cover at least one frame at {fps:g} FPS")
         history_qpos = self.prepare_history(history)
-        return self._stream_chunks(
+        return stream_chunks(
+            self,
             history_qpos,
             timeline,
             plan_frames=plan_frames,
@@ -791,85 +449,6 @@ class OMG:
             initial_noise=noise,
         )
 
-    def _stream_chunks(
-        self,
-        history_qpos: np.ndarray,
-        timeline: Timeline,
-        *,
-        plan_frames: int,
-        execute_frames: int,
-        total_frames: int | None,
-        seed: int,
-        sampler: SamplerConfig,
-        guidance: GuidanceSpec,
-        closed_loop: bool,
-        tracker: str,
-        acceleration: AccelerationConfig | None,
-        seam_blend_frames: int,
-        ensemble_decay: float,
-        clip_x0: bool,
-        initial_noise: np.ndarray | None = None,
-    ) -> Iterator[StreamChunk]:
-        fps = self.fps
-        generator = torch.Generator().manual_seed(int(seed))
-        executor = None
-        if closed_loop:
-            from omg_core.sim.executor import Executor, ExecutorConfig
-
-            executor = Executor(self.robot, ExecutorConfig(ground_offset="none"))
-
-        frame, index = 0, 0
-        sim_state: np.ndarray | None = None  # the closed loop's physics state between chunks
-        plans: list[tuple[int, np.ndarray]] = []  # (start frame, planned qpos) of plans still covering what comes
-        while total_frames is None or frame < total_frames:
-            if initial_noise is not None and index >= initial_noise.shape[0]:
-                raise ConfigError(f"initial_noise holds {initial_noise.shape[0]} plans' noise; plan {index} needs one more")
-            plan = self._plan(
-                history_qpos,
-                timeline,
-                start_frame=frame,
-                chunk_index=index,
-                generator=generator,
-                sampler=sampler,
-                guidance=guidance,
-                acceleration=acceleration,
-                seam_blend_frames=seam_blend_frames,
-                clip_x0=clip_x0,
-                initial_noise=None if initial_noise is None else initial_noise[index],
-            )
-            count = execute_frames if total_frames is None else min(execute_frames, total_frames - frame)
-            plans = [(b, q) for b, q in plans if b + q.shape[0] > frame] + [(frame, plan.qpos[:plan_frames])]
-            if len(plans) > 1 and math.isfinite(ensemble_decay):
-                executed = ensemble_plans(plans, frame, count, decay=ensemble_decay, step_frames=execute_frames)
-            else:
-                executed = plan.qpos[:count]
-            sim_summary = None
-            if executor is not None:
-                reference = np.concatenate([history_qpos[-1:], executed], axis=0)  # (count+1, 36)
-                result = executor.run(reference, fps, tracker, initial_state=sim_state)
-                executed = result.qpos[1:].astype(np.float64)
-                sim_state = result.extra["final_state"]
-                sim_summary = result.summary()
-            chunk = StreamChunk(
-                index=index,
-                start_frame=frame,
-                fps=fps,
-                planned_qpos=plan.qpos[:plan_frames].astype(np.float32),
-                executed_qpos=executed.astype(np.float32),
-                features=plan.features[:plan_frames].astype(np.float32),
-                features_normalized=plan.features_normalized[:plan_frames].astype(np.float32),
-                anchor_qpos=history_qpos[-1].astype(np.float32),
-                conditions=plan.conditions,
-                plan_seconds=plan.seconds,
-                stats={**plan.stats, "guidance": plan.guidance.to_dict(), "sampler": sampler.describe()},
-                sim=sim_summary,
-            )
-            yield chunk
-            if not np.isfinite(executed).all():
-                return  # the simulation diverged: there is no state to replan from
-            history_qpos = np.concatenate([history_qpos, executed], axis=0)[-self.history_len :]
-            frame += count
-            index += 1
 
     # ------------------------------------------------------------------ generation
 
