@@ -214,30 +214,7 @@ class ForwardKinematics:
         if missing:
             raise RobotModelError(f"{where}: missing bodies {missing}")
 
-        # Every ancestor (below the world) of an output body belongs to the tree.
-        tree_set: set[int] = set()
-        for bid in body_ids:
-            while bid != 0 and bid not in tree_set:
-                tree_set.add(bid)
-                bid = int(model.body_parentid[bid])
-        roots = sorted(b for b in tree_set if model.body_parentid[b] == 0)
-        if len(roots) != 1:
-            names = [
-                mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in roots
-            ]
-            raise RobotModelError(
-                f"{where}: the bodies must hang from one floating root, found roots {names}"
-            )
-        root = roots[0]
-        root_name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, root)
-        if (
-            model.body_jntnum[root] != 1
-            or model.jnt_type[model.body_jntadr[root]] != mujoco.mjtJoint.mjJNT_FREE
-        ):
-            raise RobotModelError(
-                f"{where}: root body {root_name!r} needs exactly one free joint"
-            )
-
+        tree_set, root = _floating_tree(model, body_ids, where)
         tree = sorted(tree_set - {root})  # MuJoCo numbers parents before children
         tree_index = {b: i for i, b in enumerate(tree)}
         tree_parent: list[int] = []
@@ -369,3 +346,32 @@ class ForwardKinematics:
             f"ForwardKinematics(bodies={len(self.body_names)}, joints={len(self.joint_names)}, "
             f"tree_bodies={self.num_tree_bodies}, chunk_size={self.chunk_size})"
         )
+
+
+def _floating_tree(model: mujoco.MjModel, body_ids: Sequence[int], where: str) -> tuple[set[int], int]:
+    """(the bodies on the way to ``body_ids`` below the world, their one floating root) of a compiled model."""
+    # Every ancestor (below the world) of an output body belongs to the tree.
+    tree_set: set[int] = set()
+    for bid in body_ids:
+        while bid != 0 and bid not in tree_set:
+            tree_set.add(bid)
+            bid = int(model.body_parentid[bid])
+    roots = sorted(b for b in tree_set if model.body_parentid[b] == 0)
+    if len(roots) != 1:
+        names = [
+            mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in roots
+        ]
+        raise RobotModelError(
+            f"{where}: the bodies must hang from one floating root, found roots {names}"
+        )
+    root = roots[0]
+    root_name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, root)
+    if (
+        model.body_jntnum[root] != 1
+        or model.jnt_type[model.body_jntadr[root]] != mujoco.mjtJoint.mjJNT_FREE
+    ):
+        raise RobotModelError(
+            f"{where}: root body {root_name!r} needs exactly one free joint"
+        )
+
+    return tree_set, root

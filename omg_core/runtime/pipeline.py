@@ -39,7 +39,6 @@ import numpy as np
 import torch
 
 from omg_core import limits
-from omg_core._version import __version__
 from omg_core.conditioning import HISTORY_KEY
 from omg_core.diffusion.guidance import Guidance
 from omg_core.diffusion.samplers import SamplerConfig, sampler_config
@@ -65,13 +64,12 @@ from omg_core.runtime.options import (
     _check_ensemble_decay,
     _check_initial_noise,
     _check_seam_blend,
-    _json_decay,
     check_seed,
 )
-from omg_core.runtime.planning import DataRangeProjection, stream_chunks
+from omg_core.runtime.planning import DataRangeProjection, generated_motion, stream_chunks
 from omg_core.runtime.profiles import PROFILES, SamplingProfile, sampling_profile
 from omg_core.runtime.results import GeneratedMotion  # re-exported: what OMG.generate returns
-from omg_core.runtime.streaming import StreamChunk, Timeline, describe_input
+from omg_core.runtime.streaming import StreamChunk, Timeline
 
 if TYPE_CHECKING:
     from omg_core.runtime.export import OnnxDenoiser
@@ -489,20 +487,7 @@ class OMG:
         sampler, steps, guidance_interval: the sampler (see :meth:`stream`; default: :attr:`sampler_defaults`).
         """
         inputs = {name: value for name, value in modality_inputs.items() if value is not None}
-        self._check_modalities(list(inputs), "generate()")
-        request = _guidance_request(guidance)
-        if isinstance(request, dict) and not isinstance(guidance, Guidance):
-            self._check_modalities(list(request), "generate(guidance=...)")
-            missing = [name for name in request if name not in inputs]
-            if missing:
-                raise ConfigError(
-                    f"generate(guidance=...): a scale is given for {', '.join(map(repr, missing))} but no such input "
-                    f"(inputs: {', '.join(inputs) or 'none'})"
-                )
-        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
-            raise ConfigError(f"seconds must be a positive number, got {seconds!r}")
-        limits.check_seconds(seconds, "seconds (motion to generate)")
-        check_seed(seed)
+        request = self._check_generate_request(inputs, guidance, seconds, seed)
         sampling = self.resolve_sampler(sampler, steps=steps, guidance_interval=guidance_interval)
         fps, horizon = self.fps, self.horizon
         plan_seconds = horizon / fps
@@ -528,53 +513,41 @@ class OMG:
             )
         )
         elapsed = time.perf_counter() - begin
-        qpos = np.concatenate([chunk.executed_qpos for chunk in chunks], axis=0)
-        raw = np.concatenate([chunk.features[: chunk.num_executed] for chunk in chunks], axis=0)
-        normalized = np.concatenate([chunk.features_normalized[: chunk.num_executed] for chunk in chunks], axis=0)
-        acc = acceleration if acceleration is not None else self.acceleration
-        meta = {
-            "generator": "omg_core.runtime.OMG.generate",
-            "model": self.describe(),
-            "conditions": {name: describe_input(value) for name, value in inputs.items()},
-            "guidance": chunks[0].stats["guidance"],
-            "guidance_request": request,
-            "seed": int(seed),
-            "steps": sampling.steps,
-            "sampler": sampling.model_dump(mode="json"),
-            "seconds": float(seconds),
-            "fps": fps,
-            "history": "stand_qpos" if history is None else f"given ({self.prepare_history(history).shape[0]} frames)",
-            "closed_loop": bool(closed_loop),
-            "tracker": tracker if closed_loop else None,
-            "acceleration": self.sampler(acc).describe(),
-            "acceleration_auto": None if self.sampler(acc).decision is None else self.sampler(acc).decision.chosen,
-            "seam_blend_frames": self.seam_blend_frames if seam_blend_frames is None else int(seam_blend_frames),
-            # JSON has no infinity: "inf" (the newest plan only) is written as the string.
-            "ensemble_decay": _json_decay(self.ensemble_decay if ensemble_decay is None else float(ensemble_decay)),
-            "clip_x0": self.clip_x0 if clip_x0 is None else bool(clip_x0),
-            "sampling_profile": self.profile.name,
-            "plans": [
-                {
-                    "start_frame": chunk.start_frame,
-                    "frames": chunk.num_executed,
-                    "sampling_ms": chunk.stats["sampling_ms"],
-                    "plan_ms": 1e3 * chunk.plan_seconds,
-                    "nfe": chunk.stats["nfe"],
-                }
-                for chunk in chunks
-            ],
-            "wall_seconds": elapsed,
-            "omg_version": __version__,
-        }
-        return GeneratedMotion(
-            qpos=qpos.astype(np.float32),
-            features=raw.astype(np.float32),
-            features_normalized=normalized.astype(np.float32),
-            fps=fps,
-            meta=meta,
-            anchors=np.stack([chunk.anchor_qpos for chunk in chunks]).astype(np.float32),
-            plan_starts=[chunk.start_frame for chunk in chunks],
+        return generated_motion(
+            self,
+            chunks,
+            inputs=inputs,
+            request=request,
+            history=history,
+            seed=seed,
+            sampling=sampling,
+            seconds=seconds,
+            closed_loop=closed_loop,
+            tracker=tracker,
+            acceleration=acceleration,
+            seam_blend_frames=seam_blend_frames,
+            ensemble_decay=ensemble_decay,
+            clip_x0=clip_x0,
+            elapsed=elapsed,
         )
+
+    def _check_generate_request(self, inputs: dict[str, Any], guidance: GuidanceSpec, seconds: Any, seed: Any) -> Any:
+        """Check :meth:`generate`'s inputs, guidance, duration and seed; returns the guidance request (for meta)."""
+        self._check_modalities(list(inputs), "generate()")
+        request = _guidance_request(guidance)
+        if isinstance(request, dict) and not isinstance(guidance, Guidance):
+            self._check_modalities(list(request), "generate(guidance=...)")
+            missing = [name for name in request if name not in inputs]
+            if missing:
+                raise ConfigError(
+                    f"generate(guidance=...): a scale is given for {', '.join(map(repr, missing))} but no such input "
+                    f"(inputs: {', '.join(inputs) or 'none'})"
+                )
+        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
+            raise ConfigError(f"seconds must be a positive number, got {seconds!r}")
+        limits.check_seconds(seconds, "seconds (motion to generate)")
+        check_seed(seed)
+        return request
 
     def __repr__(self) -> str:
         return (

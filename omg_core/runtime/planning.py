@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from omg_core._version import __version__
 from omg_core.conditioning import HISTORY_KEY, Condition
 from omg_core.diffusion.guidance import Guidance
 from omg_core.diffusion.samplers import SamplerConfig, make_scheduler
@@ -22,11 +23,14 @@ from omg_core.motion.normalizer import Normalizer
 from omg_core.plugins.manager import get_modality
 from omg_core.runtime.acceleration import AccelerationConfig
 from omg_core.runtime.guidance_request import GuidanceSpec, resolve_guidance
+from omg_core.runtime.options import _json_decay
+from omg_core.runtime.results import GeneratedMotion
 from omg_core.runtime.streaming import (
     PlanContext,
     StreamChunk,
     Timeline,
     blend_plan_start,
+    describe_input,
     ensemble_plans,
     window_condition,
 )
@@ -34,7 +38,7 @@ from omg_core.runtime.streaming import (
 if TYPE_CHECKING:
     from omg_core.runtime.pipeline import OMG
 
-__all__ = ["DataRangeProjection", "plan_motion", "stream_chunks"]
+__all__ = ["DataRangeProjection", "generated_motion", "plan_motion", "stream_chunks"]
 
 
 class DataRangeProjection:
@@ -241,3 +245,72 @@ def stream_chunks(
         history_qpos = np.concatenate([history_qpos, executed], axis=0)[-pipe.history_len :]
         frame += count
         index += 1
+
+
+def generated_motion(
+    pipe: OMG,
+    chunks: list[StreamChunk],
+    *,
+    inputs: dict[str, Any],
+    request: Any,
+    history: Any,
+    seed: int,
+    sampling: SamplerConfig,
+    seconds: float,
+    closed_loop: bool,
+    tracker: str,
+    acceleration: AccelerationConfig | None,
+    seam_blend_frames: int | None,
+    ensemble_decay: float | None,
+    clip_x0: bool | None,
+    elapsed: float,
+) -> GeneratedMotion:
+    """The executed chunks of :meth:`OMG.generate` joined into one motion, with the meta of the call."""
+    fps = pipe.fps
+    qpos = np.concatenate([chunk.executed_qpos for chunk in chunks], axis=0)
+    raw = np.concatenate([chunk.features[: chunk.num_executed] for chunk in chunks], axis=0)
+    normalized = np.concatenate([chunk.features_normalized[: chunk.num_executed] for chunk in chunks], axis=0)
+    acc = acceleration if acceleration is not None else pipe.acceleration
+    meta = {
+        "generator": "omg_core.runtime.OMG.generate",
+        "model": pipe.describe(),
+        "conditions": {name: describe_input(value) for name, value in inputs.items()},
+        "guidance": chunks[0].stats["guidance"],
+        "guidance_request": request,
+        "seed": int(seed),
+        "steps": sampling.steps,
+        "sampler": sampling.model_dump(mode="json"),
+        "seconds": float(seconds),
+        "fps": fps,
+        "history": "stand_qpos" if history is None else f"given ({pipe.prepare_history(history).shape[0]} frames)",
+        "closed_loop": bool(closed_loop),
+        "tracker": tracker if closed_loop else None,
+        "acceleration": pipe.sampler(acc).describe(),
+        "acceleration_auto": None if pipe.sampler(acc).decision is None else pipe.sampler(acc).decision.chosen,
+        "seam_blend_frames": pipe.seam_blend_frames if seam_blend_frames is None else int(seam_blend_frames),
+        # JSON has no infinity: "inf" (the newest plan only) is written as the string.
+        "ensemble_decay": _json_decay(pipe.ensemble_decay if ensemble_decay is None else float(ensemble_decay)),
+        "clip_x0": pipe.clip_x0 if clip_x0 is None else bool(clip_x0),
+        "sampling_profile": pipe.profile.name,
+        "plans": [
+            {
+                "start_frame": chunk.start_frame,
+                "frames": chunk.num_executed,
+                "sampling_ms": chunk.stats["sampling_ms"],
+                "plan_ms": 1e3 * chunk.plan_seconds,
+                "nfe": chunk.stats["nfe"],
+            }
+            for chunk in chunks
+        ],
+        "wall_seconds": elapsed,
+        "omg_version": __version__,
+    }
+    return GeneratedMotion(
+        qpos=qpos.astype(np.float32),
+        features=raw.astype(np.float32),
+        features_normalized=normalized.astype(np.float32),
+        fps=fps,
+        meta=meta,
+        anchors=np.stack([chunk.anchor_qpos for chunk in chunks]).astype(np.float32),
+        plan_starts=[chunk.start_frame for chunk in chunks],
+    )
