@@ -40,6 +40,9 @@ How it is computed (and why it is fast):
 
 Works for any batch shape, float32/float64 and any device, and is
 differentiable with respect to ``qpos``.
+
+This module is the front (:class:`ForwardKinematics`, built from an ``MjModel``); the construction-time
+plan lives in :mod:`omg_core.motion.fk_plan`, the evaluation kernels in :mod:`omg_core.motion.fk_kernels`.
 """
 
 from __future__ import annotations

@@ -26,6 +26,10 @@ against the current one: other data means a different run, so it is refused
 unless ``force_resume`` (``--force-resume``), which is logged. A damaged latest
 checkpoint (its hashes no longer match) is moved aside and the previous intact
 one is used, with a notice.
+
+The loop and the step live here; the run directory (resume checks, checkpoints, export) in
+:mod:`omg_core.train.run_dir`, metrics and progress in :mod:`omg_core.train.reporting`, the data
+streams and per-step seeds in :mod:`omg_core.train.data_stream`.
 """
 
 from __future__ import annotations
