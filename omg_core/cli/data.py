@@ -33,7 +33,7 @@ data_app = typer.Typer(
     no_args_is_help=True,
 )
 
-DATA_COMMAND_MODULES: list[str] = ["omg_core.cli.data_filter"]
+DATA_COMMAND_MODULES: list[str] = ["omg_core.cli.data_filter", "omg_core.cli.data_tasks"]
 """Modules adding ``omg data`` commands through ``register_data(data_app)``."""
 
 

@@ -71,7 +71,20 @@ def evaluate(
     ] = None,
     task: Annotated[
         str | None,
-        typer.Option("--task", "-t", help="text | audio | human_ref | pico | rollout (30 s of replanning per window)"),
+        typer.Option(
+            "--task",
+            "-t",
+            help="text | audio | human_ref | pico | rollout (30 s of replanning per window), or a plugin task "
+            "(e.g. perceptive-locomotion; `omg plugins list` shows them)",
+        ),
+    ] = None,
+    task_options: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--task-option",
+            help="Plugin tasks: KEY=VALUE option of the task (repeatable), e.g. layouts_per_color=30.",
+            show_default=False,
+        ),
     ] = None,
     model: Annotated[str | None, typer.Option("--model", "-m", help="Checkpoint directory or hub id to evaluate.")] = None,
     motions: Annotated[
@@ -206,6 +219,16 @@ def evaluate(
         write_manifest_only,
     )
 
+    if task is not None and task not in TASKS:  # a task a plugin provides (omg_core.eval.tasks)
+        from omg_core.cli.eval_tasks import run_plugin_task
+
+        run_plugin_task(
+            task, model=model, seed=seed, steps=steps, guidance=guidance, simulate=not no_sim, tracker=tracker,
+            device=device, options=task_options, out=out, json_output=json_output,
+        )
+        return
+    if task_options:
+        raise ConfigError("omg eval: --task-option is for plugin tasks; the built-in tasks take their own options")
     if data is None:
         raise ConfigError("omg eval: --data DATASET is required (see `omg eval --help`)")
     if task not in TASKS:

@@ -30,7 +30,7 @@ import math
 import re
 import typing
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -350,6 +350,15 @@ class ModalitySpec(ABC):
         a mapping), with errors naming the file.
         """
         return value
+
+    def tasks(self) -> Mapping[str, Any]:
+        """Optional: tasks this modality provides, by name (``omg eval --task NAME``, ``omg data`` generators).
+
+        Each value is an object with ``evaluate(model, request, progress) -> dict`` (a JSON-able report)
+        and, when the task makes its own training data, ``generate_data(out, options, progress) -> dict``;
+        see :mod:`omg_core.eval.tasks`. The default provides none.
+        """
+        return {}
 
     def official_keys(self) -> OfficialKeys | None:
         """Optional: this modality's place in official OMG release checkpoints (None: it has none)."""

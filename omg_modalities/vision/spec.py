@@ -82,5 +82,11 @@ class VisionSpec(ModalitySpec):
             extra={COMMAND_KEY: torch.zeros(batch_size, dtype=torch.long)},
         )
 
+    def tasks(self) -> dict[str, Any]:
+        # Imported on demand: the task modules need MuJoCo and onnxruntime only when they run.
+        from omg_modalities.vision.perceptive.task import PerceptiveLocomotionTask
+
+        return {PerceptiveLocomotionTask.name: PerceptiveLocomotionTask()}
+
     def example_input(self, config: VisionConfig, horizon: int, fps: float) -> VisionInput:
         return VisionInput(image=example_image(config.image_size), command=config.commands[0])
