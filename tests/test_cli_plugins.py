@@ -86,7 +86,10 @@ def test_json_lists_in_process_modalities(monkeypatch):
         "input_dim": 3,
         "dropout": 0.25,
         "guidance_scale": 2.0,
-        "config": {"kind": "constant", "dropout": 0.25, "guidance_scale": 2.0, "dim": 3, "encoder_dim": 16},
+        "config": {
+            "kind": "constant", "dropout": 0.25, "guidance_scale": 2.0, "solo_guidance_scale": None, "dim": 3,
+            "encoder_dim": 16,
+        },
     }
     assert (tag["name"], tag["interface"], tag["input_dim"], tag["dropout"], tag["guidance_scale"]) == (
         "tag",
