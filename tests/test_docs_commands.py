@@ -18,7 +18,7 @@ import pytest
 from omg_core.cli import reference
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-PAGES = ["user-guide.md", "index.md", "benchmarks.md", "formats.md", "reliability.md", "limits.md", "official.md", "serve.md"]
+PAGES = ["user-guide.md", "index.md", "benchmarks.md", "formats.md", "reliability.md", "limits.md", "official.md", "serve.md", "perceptive_locomotion.md"]
 
 
 def _split_outside_quotes(line: str) -> list[str]:
