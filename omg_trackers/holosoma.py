@@ -297,3 +297,6 @@ def create_holosoma_tracker(**options: Any) -> HolosomaWBTTracker:
 @hookimpl
 def omg_register_trackers(register):  # type: ignore[no-untyped-def]
     register("holosoma", create_holosoma_tracker)
+    from omg_trackers.holosoma_loco import create_holosoma_loco_tracker  # the walking policies, same package
+
+    register("holosoma_loco", create_holosoma_loco_tracker)

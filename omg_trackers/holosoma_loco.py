@@ -42,7 +42,15 @@ from omg_core.errors import ConfigError
 from omg_core.sim.policy import ObservationLayout, OnnxPolicy, joint_permutation
 from omg_trackers.holosoma import DEFAULT_DOF_ANGLES, PACKAGE, TRAINING_EFFORT_LIMITS
 
-__all__ = ["LOCO_LAYOUT", "LOCO_POLICIES", "HolosomaLocomotion", "loco_model_path", "standing_qpos"]
+__all__ = [
+    "LOCO_LAYOUT",
+    "LOCO_POLICIES",
+    "HolosomaLocoTracker",
+    "HolosomaLocomotion",
+    "create_holosoma_loco_tracker",
+    "loco_model_path",
+    "standing_qpos",
+]
 
 LOCO_POLICIES = {
     "ppo": "models/loco/g1_29dof/ppo_g1_29dof.onnx",
@@ -198,8 +206,8 @@ class HolosomaLocomotion:
         }
         return LOCO_LAYOUT.assemble(terms, self.history)
 
-    def step(self, data: mujoco.MjData, command: Any) -> None:
-        """One 50 Hz control step with ``command`` = (v_x, v_y, ω_z) in the heading frame."""
+    def joint_targets(self, data: mujoco.MjData, command: Any) -> np.ndarray:
+        """One control step's (29,) PD targets (qpos36 joint order) for ``command`` = (v_x, v_y, ω_z)."""
         command = np.asarray(command, dtype=np.float64).reshape(3)
         self._update_phase(command)
         observation = self.observation(data, command)
@@ -208,6 +216,12 @@ class HolosomaLocomotion:
         self.last_action = action
         targets = self.default.copy()
         targets[self.perm] += ACTION_SCALE * action  # policy order -> qpos36 order
+        self.steps += 1
+        return targets
+
+    def step(self, data: mujoco.MjData, command: Any) -> None:
+        """One 50 Hz control step with ``command`` = (v_x, v_y, ω_z) in the heading frame: policy, then PD substeps."""
+        targets = self.joint_targets(data, command)
         robot = self.robot
         for _ in range(self.substeps):
             q = data.qpos[robot.joint_qpos]
@@ -217,4 +231,88 @@ class HolosomaLocomotion:
             data.qfrc_applied[:] = 0.0
             data.qfrc_applied[robot.joint_dof] = torque
             mujoco.mj_step(self.model, data)
-        self.steps += 1
+
+
+def _yaw(quat: np.ndarray) -> float:
+    w, x, y, z = quat
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class HolosomaLocoTracker:
+    """Tracker ``holosoma_loco``: executes a reference's *root path* with the holosoma walking policy.
+
+    Each 50 Hz control step turns the reference into a velocity command — the
+    reference pelvis velocity plus ``position_gain`` × the horizontal position
+    error toward the reference ``lookahead_s`` ahead, rotated into the heading
+    frame, and ``heading_gain`` × the yaw error — clipped to the policy's command
+    ranges (±1), zero below ``deadband`` (the policy then stands). Legs and arms
+    are the policy's own: the reference's joint angles are not tracked. It is the
+    tracker for locomotion plans (where the whole-body trackers cannot keep a
+    walking G1 up); runs that continue a previous simulation (``initial_state``:
+    MuJoCo time > 0) keep the gait phase and last action.
+    """
+
+    name = "holosoma_loco"
+
+    def __init__(
+        self,
+        policy: str = "ppo",
+        position_gain: float = 1.0,
+        heading_gain: float = 1.5,
+        lookahead_s: float = 0.3,
+        deadband: float = 0.05,
+    ) -> None:
+        for label, value in (("position_gain", position_gain), ("heading_gain", heading_gain), ("lookahead_s", lookahead_s),
+                             ("deadband", deadband)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"holosoma_loco tracker: {label} must be a finite number >= 0, got {value!r}")
+        self.policy_name = policy
+        self.position_gain, self.heading_gain = float(position_gain), float(heading_gain)
+        self.lookahead_s, self.deadband = float(lookahead_s), float(deadband)
+        loco_model_path(policy)  # fail early, naming the package, when it is missing
+        self._walker: HolosomaLocomotion | None = None
+
+    def reset(self, model: mujoco.MjModel, data: mujoco.MjData, reference: Any) -> None:
+        if self._walker is None or self._walker.model is not model:
+            self._walker = HolosomaLocomotion(model, policy=self.policy_name)
+        elif data.time <= 0.0:  # a fresh simulation, not the continuation of the previous run
+            self._walker.reset()
+
+    def command(self, data: mujoco.MjData, reference: Any, time: float) -> np.ndarray:
+        walker = self._walker
+        assert walker is not None
+        root = walker.robot.root_qpos
+        position = data.qpos[root : root + 2]
+        yaw = _yaw(data.qpos[root + 3 : root + 7])
+        ahead = min(time + self.lookahead_s, reference.duration)
+        target = reference.qpos_at(ahead)
+        velocity = np.asarray(reference.qvel_at(time)[:2], dtype=np.float64)
+        world = velocity + self.position_gain * (target[:2] - position) / max(self.lookahead_s, 1e-3)
+        cos_yaw, sin_yaw = math.cos(yaw), math.sin(yaw)
+        forward = cos_yaw * world[0] + sin_yaw * world[1]
+        sideways = -sin_yaw * world[0] + cos_yaw * world[1]
+        turn = self.heading_gain * _wrap(_yaw(target[3:7]) - yaw)
+        command = np.clip(np.array([forward, sideways, turn]), -1.0, 1.0)
+        if np.linalg.norm(command[:2]) < self.deadband and abs(command[2]) < self.deadband:
+            command[:] = 0.0
+        return command
+
+    def act(self, model: mujoco.MjModel, data: mujoco.MjData, reference: Any, time: float) -> Any:
+        from omg_core.sim.trackers import Action
+
+        walker = self._walker
+        assert walker is not None
+        targets = walker.joint_targets(data, self.command(data, reference, time))
+        return Action.impedance(targets, kp=walker.kp, kd=walker.kd, effort_limits=walker.effort)
+
+
+def create_holosoma_loco_tracker(**options: Any) -> HolosomaLocoTracker:
+    """Factory registered as ``holosoma_loco`` (options: policy, position_gain, heading_gain, lookahead_s, deadband)."""
+    try:
+        return HolosomaLocoTracker(**options)
+    except TypeError as exc:
+        raise ConfigError(f"holosoma_loco tracker options: {exc}") from None

@@ -288,3 +288,29 @@ def test_data_cli_makes_demos(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert report["generated_this_run"] == 0 and report["attempted"] == 3
     assert main(["data", "perceptive-demos", "--out", str(demos), "--episodes-per-color", "1", "--seed", "9"]) == 2
     assert "seed" in capsys.readouterr().err
+
+
+def test_holosoma_loco_tracker_executes_a_demonstration(demos: Path) -> None:
+    """The walking-policy tracker follows a demonstration's root path in chunks, as the closed loop runs it."""
+    from omg_core.plugins.manager import get_tracker
+    from omg_core.sim.executor import Executor, ExecutorConfig
+    from omg_modalities.vision.perceptive.demos import load_demo_index
+
+    episode = sorted(load_demo_index(demos))[0]
+    qpos = np.load(demos / "motions" / f"{episode}.qpos.npy").astype(np.float64)
+    executor = Executor(None, ExecutorConfig(ground_offset="none"))
+    tracker = get_tracker("holosoma_loco")()
+    state, executed = None, [qpos[0]]
+    for start in range(0, qpos.shape[0] - 1, 15):
+        result = executor.run(qpos[start : start + 16], 30.0, tracker, initial_state=state)
+        assert not result.fallen
+        state = result.extra["final_state"]
+        executed.extend(result.qpos[1:])
+    executed = np.asarray(executed)
+    assert executed.shape == qpos.shape
+    assert np.linalg.norm(executed[-1, :2] - qpos[-1, :2]) < 0.15  # ends where the demonstration ends
+    assert np.abs(executed[:, :2] - qpos[:, :2]).max() < 0.3
+    with pytest.raises(ConfigError, match="position_gain"):
+        get_tracker("holosoma_loco")(position_gain=-1.0)
+    with pytest.raises(ConfigError, match="options"):
+        get_tracker("holosoma_loco")(nope=1)

@@ -168,7 +168,7 @@ def test_holosoma_plugin_registers_through_the_hook(tmp_path):
         assert "holosoma" not in list_trackers()
         info = register_plugin(holosoma, name="holosoma-test")
         try:
-            assert info.trackers == ("holosoma",)
+            assert info.trackers == ("holosoma", "holosoma_loco")  # the WBT and the walking policies
             factory = get_tracker("holosoma")
             path = _wbt_policy(tmp_path / "tiny.onnx", list(JOINT_NAMES))
             assert isinstance(factory(policy=str(path)), HolosomaWBTTracker)

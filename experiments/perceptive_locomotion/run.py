@@ -15,8 +15,11 @@
    curve; each point is a separate run continued from the previous one's
    checkpoint — so points share their prefix).
 3. **Evaluation** (``omg eval --task perceptive-locomotion``) on held-out
-   layouts: physics (default tracker), kinematic, wrong-command and
-   blank-image rows.
+   layouts: physics, kinematic, wrong-command and blank-image rows with the
+   first of ``--trackers`` (default ``holosoma_loco``: the walking policy
+   executing the plan's root path — the whole-body ``wbc`` tracker cannot keep
+   even the demonstrations' walking upright), and the physics row with each
+   other tracker (default: ``wbc``, the default tracker).
 
 Results go to ``WORK/results.json``; every stage resumes when rerun.
 The numbers are what CPU minutes buy, not the paper's (GPU hours): report them as they are.
@@ -50,6 +53,11 @@ def main() -> None:
     parser.add_argument("--rows", default="physics,kinematic,wrong_command,blank_image")
     parser.add_argument("--sampler-steps", type=int, default=None, help="Sampler steps per plan (default: the model's).")
     parser.add_argument("--settings", default="scratch,pretrained")
+    parser.add_argument(
+        "--trackers",
+        default="holosoma_loco,wbc",
+        help="Physics trackers: the first runs every row, the others the physics row only (as physics[NAME]).",
+    )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -85,7 +93,14 @@ def main() -> None:
             kwargs: dict[str, Any] = {"base": base} if setting == "pretrained" else {"preset": "S", "backbone": base_backbone(base)}
             train = train_perceptive(demos_dir, run, steps=step, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                                      checkpoint_every=max(1, min(step, 250)), **kwargs)
-            report = evaluate_perceptive(Path(train["export_dir"]), eval_config)
+            trackers = args.trackers.split(",")
+            report = evaluate_perceptive(Path(train["export_dir"]), eval_config.model_copy(update={"tracker": trackers[0]}))
+            for other in trackers[1:]:
+                extra = evaluate_perceptive(
+                    Path(train["export_dir"]), eval_config.model_copy(update={"tracker": other, "rows": ("physics",)})
+                )
+                report["rows"][f"physics[{other}]"] = extra["rows"]["physics"]
+                report["rollouts"] += [{**r, "row": f"physics[{other}]"} for r in extra["rollouts"]]
             rows = {name: {**row, "wilson95": success_rate_interval(row["successes"], row["rollouts"])}
                     for name, row in report["rows"].items()}
             results["runs"][key] = {"setting": setting, "steps": step, "train": train, "rows": rows,
