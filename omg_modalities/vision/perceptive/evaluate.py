@@ -13,6 +13,13 @@ One rollout (the paper's protocol, app. "Perceptive Locomotion"):
    horizontal position lies inside the commanded square (edges included)
    at some frame.
 
+``tracker`` defaults to ``wbc``, the project's default tracker. It cannot
+keep a walking G1 up: executing the *demonstrations themselves* in 0.5 s
+chunks, ``wbc`` and ``pd`` fall within 2–3 s. ``tracker="holosoma_loco"``
+(the holosoma walking policy following each plan's root path,
+:mod:`omg_trackers.holosoma_loco`) executes them to within a few centimetres;
+the experiment reports both.
+
 Rows, on the same held-out layouts (``layout_seeds(seed, ·, split="eval")``,
 disjoint from the demonstrations'):
 
