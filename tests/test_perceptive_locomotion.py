@@ -265,7 +265,8 @@ def test_eval_cli_names_unknown_tasks(capsys: pytest.CaptureFixture[str]) -> Non
     from omg_core.cli.main import main
 
     assert main(["eval", "--task", "perceptive-locomotoin", "--model", "x"]) == 2
-    assert "perceptive-locomotion" in capsys.readouterr().err  # the available plugin tasks are listed
+    error = capsys.readouterr().err
+    assert "--task must be one of" in error and "perceptive-locomotion" in error  # built-in and plugin tasks listed
 
 
 def test_task_options_are_parsed_strictly() -> None:

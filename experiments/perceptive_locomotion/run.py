@@ -92,7 +92,7 @@ def main() -> None:
             run = args.work / f"{setting}"
             kwargs: dict[str, Any] = {"base": base} if setting == "pretrained" else {"preset": "S", "backbone": base_backbone(base)}
             train = train_perceptive(demos_dir, run, steps=step, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                                     checkpoint_every=max(1, min(step, 250)), **kwargs)
+                                     checkpoint_every=max(1, min(step, 50)), **kwargs)
             trackers = args.trackers.split(",")
             report = evaluate_perceptive(Path(train["export_dir"]), eval_config.model_copy(update={"tracker": trackers[0]}))
             for other in trackers[1:]:

@@ -221,7 +221,14 @@ def evaluate(
 
     if task is not None and task not in TASKS:  # a task a plugin provides (omg_core.eval.tasks)
         from omg_core.cli.eval_tasks import run_plugin_task
+        from omg_core.eval.tasks import list_tasks
 
+        plugin_tasks = list(list_tasks())
+        if task not in plugin_tasks:
+            raise ConfigError(
+                f"omg eval: --task must be one of {', '.join(TASKS)} or a plugin task "
+                f"({', '.join(plugin_tasks) or 'none installed'}), got {task!r}"
+            )
         run_plugin_task(
             task, model=model, seed=seed, steps=steps, guidance=guidance, simulate=not no_sim, tracker=tracker,
             device=device, options=task_options, out=out, json_output=json_output,
