@@ -74,8 +74,16 @@ def evaluate(
         typer.Option(
             "--task",
             "-t",
-            help="A task the installed plugins register (omg plugins list; built-in: text, audio, human_ref, pico) "
-            "or rollout (30 s of replanning per window).",
+            help="A task the installed plugins register (omg plugins list; built-in: text, audio, human_ref, pico), "
+            "rollout (30 s of replanning per window), or a closed-loop plugin task (e.g. perceptive-locomotion).",
+        ),
+    ] = None,
+    task_options: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--task-option",
+            help="Closed-loop plugin tasks: KEY=VALUE option of the task (repeatable), e.g. layouts_per_color=30.",
+            show_default=False,
         ),
     ] = None,
     model: Annotated[str | None, typer.Option("--model", "-m", help="Checkpoint directory or hub id to evaluate.")] = None,
@@ -210,6 +218,18 @@ def evaluate(
         write_manifest_only,
     )
 
+    from omg_core.eval.experiment_tasks import list_tasks
+
+    if task is not None and task in list_tasks():  # a closed-loop task a plugin provides (experiment_tasks)
+        from omg_core.cli.eval_tasks import run_plugin_task
+
+        run_plugin_task(
+            task, model=model, seed=seed, steps=steps, guidance=guidance, simulate=not no_sim, tracker=tracker,
+            device=device, options=task_options, out=out, json_output=json_output,
+        )
+        return
+    if task_options:
+        raise ConfigError("omg eval: --task-option is for plugin tasks; the built-in tasks take their own options")
     if data is None:
         raise ConfigError("omg eval: --data DATASET is required (see `omg eval --help`)")
     from omg_core.eval.tasks import ROLLOUT_TASK, get_eval_task

@@ -54,7 +54,11 @@ def get_eval_task(name: str) -> EvalTask:
 
     close = difflib.get_close_matches(name, [*tasks, ROLLOUT_TASK], n=1)
     hint = f' (did you mean "{close[0]}"?)' if close else ""
+    from omg_core.eval.experiment_tasks import list_tasks as closed_loop_tasks
+
+    closed_loop = ", ".join(closed_loop_tasks())
     raise ConfigError(
-        f"unknown eval task {name!r}{hint}; available: {', '.join(eval_task_names())} "
+        f"unknown eval task {name!r}{hint}; available: {', '.join(eval_task_names())}"
+        f"{'; closed-loop: ' + closed_loop if closed_loop else ''} "
         "(a plugin adds one through omg_register_eval_tasks; see omg plugins list)"
     )

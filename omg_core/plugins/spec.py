@@ -396,6 +396,14 @@ class ModalitySpec(ABC):
         if options:
             raise ConditionError(f"modality {self.name!r} takes no command-line options, got {sorted(options)}")
         return self.from_cli(value)
+    def tasks(self) -> Mapping[str, Any]:
+        """Optional: tasks this modality provides, by name (``omg eval --task NAME``, ``omg data`` generators).
+
+        Each value is an object with ``evaluate(model, request, progress) -> dict`` (a JSON-able report)
+        and, when the task makes its own training data, ``generate_data(out, options, progress) -> dict``;
+        see :mod:`omg_core.eval.experiment_tasks`. The default provides none.
+        """
+        return {}
 
     def official_keys(self) -> OfficialKeys | None:
         """Optional: this modality's place in official OMG release checkpoints (None: it has none)."""
