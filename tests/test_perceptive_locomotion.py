@@ -266,7 +266,7 @@ def test_eval_cli_names_unknown_tasks(capsys: pytest.CaptureFixture[str]) -> Non
 
     assert main(["eval", "--task", "perceptive-locomotoin", "--model", "x"]) == 2
     error = capsys.readouterr().err
-    assert "--task must be one of" in error and "perceptive-locomotion" in error  # built-in and plugin tasks listed
+    assert "unknown eval task" in error and "human_ref" in error and "perceptive-locomotion" in error  # both kinds
 
 
 def test_task_options_are_parsed_strictly() -> None:

@@ -228,14 +228,14 @@ def evaluate(
             device=device, options=task_options, out=out, json_output=json_output,
         )
         return
+    from omg_core.eval.tasks import ROLLOUT_TASK, get_eval_task
+
+    if task is not None and task != ROLLOUT_TASK:
+        get_eval_task(task)  # unknown names: the error lists the registered and the closed-loop tasks
     if task_options:
         raise ConfigError("omg eval: --task-option is for plugin tasks; the built-in tasks take their own options")
     if data is None:
         raise ConfigError("omg eval: --data DATASET is required (see `omg eval --help`)")
-    from omg_core.eval.tasks import ROLLOUT_TASK, get_eval_task
-
-    if task != ROLLOUT_TASK:
-        get_eval_task(task)  # unknown names: the error lists the registered tasks
     if split not in ("val", "train", "all"):
         raise ConfigError(f"omg eval: --split must be val, train or all, got {split!r}")
     if baseline not in BASELINES:

@@ -113,9 +113,12 @@ def perceptive_rollout(
     fell = diverged = False
     begin = time.perf_counter()
     guidance = None if config.guidance is None else {"vision": config.guidance}
+    from omg_modalities.vision.camera import EgocentricRenderer
+
     scene = build_vision_scene(pipe.robot, targets=layout.targets)
+    renderer = None
     try:
-        renderer = scene.renderer()
+        renderer = EgocentricRenderer(scene)
         plan_index = 0
         while len(frames) < config.budget_frames:
             image = renderer.render(history[-1])  # the camera sees the current (executed) state
@@ -147,6 +150,8 @@ def perceptive_rollout(
             if fell:
                 break
     finally:
+        if renderer is not None:
+            renderer.close()
         scene.close()
     qpos = np.asarray(frames[: config.budget_frames]).reshape(-1, 36)
     success = bool(qpos.shape[0] > 0 and pelvis_reached(qpos, square))
