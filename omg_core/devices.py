@@ -8,7 +8,7 @@ import torch
 
 from omg_core.errors import ConfigError
 
-__all__ = ["parse_device"]
+__all__ = ["cpu_has_fast_bf16", "parse_device"]
 
 _DEVICE = re.compile(r"^(cpu|cuda|mps)(?::(\d+))?$")
 
@@ -39,3 +39,24 @@ def parse_device(device: torch.device | str) -> torch.device:
     if kind == "mps" and not torch.backends.mps.is_available():
         raise ConfigError(f"device {text!r}: MPS is not available on this machine")
     return torch.device(text)
+
+
+# CPU features with native bf16 matrix math (x86 /proc/cpuinfo names; ARM "Features": bf16).
+_FAST_BF16_FLAGS = frozenset({"amx_bf16", "avx512_bf16", "bf16"})
+
+
+def cpu_has_fast_bf16() -> bool:
+    """Does this CPU multiply bf16 natively (AMX / AVX-512 BF16 / ARM BF16)?
+
+    Without it, torch emulates bf16 matmuls and bf16 autocast is 3-9x *slower* than fp32 (measured on
+    AVX2-only AMD EPYC, docs/runtime.md). Reads /proc/cpuinfo; False where that is not available.
+    """
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
+            for line in handle:
+                key, _, value = line.partition(":")
+                if key.strip().lower() in ("flags", "features"):
+                    return bool(_FAST_BF16_FLAGS & set(value.split()))
+    except OSError:
+        pass
+    return False

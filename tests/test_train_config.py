@@ -33,7 +33,7 @@ def test_defaults_are_the_papers_hyperparameters():
     assert config.lr_schedule.warmup_steps == 2000
     assert config.lr_schedule.min_lr == 1e-6
     assert config.lr_schedule.decay == "cosine"
-    assert config.precision == "bf16"
+    assert config.precision == "auto"  # the paper's bf16 where the device multiplies bf16 natively (below)
     assert config.steps == 100_000
     assert config.batch_size == 128
     assert config.global_batch_size(8) == 1024  # paper: 8 GPUs x 128
@@ -233,3 +233,31 @@ def test_without_torchrun_the_context_is_a_world_of_one(monkeypatch):
     with pytest.raises(ConfigError, match="not an integer"):
         monkeypatch.setenv("WORLD_SIZE", "two")
         DistributedContext.from_env("cpu")
+
+
+def test_auto_precision_is_bf16_only_where_bf16_is_fast(monkeypatch):
+    import torch
+
+    import omg_core.devices
+    from omg_core.train.precision import resolve_precision
+
+    cpu = torch.device("cpu")
+    assert resolve_precision("bf16", cpu) == "bf16" and resolve_precision("fp32", cpu) == "fp32"
+    monkeypatch.setattr(omg_core.devices, "cpu_has_fast_bf16", lambda: True)
+    assert resolve_precision("auto", cpu) == "bf16"
+    monkeypatch.setattr(omg_core.devices, "cpu_has_fast_bf16", lambda: False)
+    assert resolve_precision("auto", cpu) == "fp32"
+
+
+def test_cpu_bf16_detection_reads_the_cpu_flags(monkeypatch, tmp_path):
+    import builtins
+
+    from omg_core.devices import cpu_has_fast_bf16
+
+    real_open = builtins.open
+    for flags, expected in (("fpu avx2 fma", False), ("fpu avx512f avx512_bf16", True), ("fp asimd bf16", True)):
+        fake = tmp_path / "cpuinfo"
+        fake.write_text(f"processor\t: 0\nflags\t\t: {flags}\n")
+        monkeypatch.setattr(builtins, "open", lambda path, *a, _f=fake, **k: real_open(_f if path == "/proc/cpuinfo" else path, *a, **k))
+        assert cpu_has_fast_bf16() is expected, flags
+        monkeypatch.setattr(builtins, "open", real_open)

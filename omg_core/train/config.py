@@ -166,7 +166,11 @@ class TrainConfig(_Section):
     steps: int = Field(100_000, ge=1, description="Optimizer steps (paper: 100k).")
     batch_size: int = Field(128, ge=1, description="Per-process micro-batch (paper: 128 per GPU).")
     grad_accum: int = Field(1, ge=1, description="Micro-batches per optimizer step.")
-    precision: Literal["bf16", "fp32"] = Field("bf16", description="bf16 autocast (paper) or plain fp32.")
+    precision: Literal["auto", "bf16", "fp32"] = Field(
+        "auto",
+        description="bf16 autocast (paper), plain fp32, or auto: bf16 on CUDA and on CPUs with native bf16 matmuls "
+        "(AMX / AVX-512 BF16), fp32 elsewhere (bf16 is several times slower there).",
+    )
     attention_fp32: Literal["auto", "always", "never"] = Field(
         "auto",
         description="Run the attention core in fp32 under bf16 autocast; auto: on CPU only, where bf16 attention "

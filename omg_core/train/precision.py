@@ -40,6 +40,20 @@ class Float32Attention(TorchFunctionMode):
         return func(*args, **kwargs)
 
 
+def resolve_precision(setting: Literal["auto", "bf16", "fp32"], device: torch.device) -> Literal["bf16", "fp32"]:
+    """The training precision for ``setting``: ``auto`` is bf16 on CUDA and on CPUs with native bf16 matmuls
+    (AMX, AVX-512 BF16, ARM BF16), fp32 elsewhere, where bf16 autocast is several times slower."""
+    if setting != "auto":
+        return setting
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    if device.type == "cpu":
+        from omg_core.devices import cpu_has_fast_bf16
+
+        return "bf16" if cpu_has_fast_bf16() else "fp32"
+    return "fp32"
+
+
 def use_fp32_attention(setting: Literal["auto", "always", "never"], device: torch.device, precision: str) -> bool:
     """Whether :class:`Float32Attention` applies: only under bf16, and for ``auto`` only on CPU."""
     if precision != "bf16" or setting == "never":

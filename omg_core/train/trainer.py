@@ -70,7 +70,7 @@ from omg_core.train.data_stream import (
 )
 from omg_core.train.distributed import DistributedContext
 from omg_core.train.ema import EMA
-from omg_core.train.precision import autocast, use_fp32_attention
+from omg_core.train.precision import autocast, resolve_precision, use_fp32_attention
 from omg_core.train.reporting import ReportingMixin, _MetricsLog
 from omg_core.train.result import TrainingError, TrainResult
 from omg_core.train.run_dir import (  # the layout names, re-exported where they were defined
@@ -234,7 +234,8 @@ class Trainer(RunDirectoryMixin, ReportingMixin):
         self.lr_schedule = WarmupCosineSchedule(config.optimizer.lr, config.steps, config.lr_schedule)
         self.diffusion = CosineSchedule()
         self.ema = EMA(self.model, config.ema.decay, warmup=config.ema.warmup) if config.ema.enabled else None
-        self.fp32_attention = use_fp32_attention(config.attention_fp32, self.device, config.precision)
+        self.precision = resolve_precision(config.precision, self.device)  # auto: what this device does fast
+        self.fp32_attention = use_fp32_attention(config.attention_fp32, self.device, self.precision)
         self.ddp_model: nn.Module = self.model
         self._draw_cache: tuple[Any, ...] | None = None
         self.metrics = _MetricsLog(self.run_dir, self.ctx.is_main, config.logging.tensorboard)
@@ -332,7 +333,7 @@ class Trainer(RunDirectoryMixin, ReportingMixin):
         if self.config.history_noise > 0 and stream == _TRAIN_STREAM:
             conditions[HISTORY_KEY] = self._noisy_history(conditions[HISTORY_KEY], total, rows, step)
         x_t = self.diffusion.add_noise(future, noise, timesteps)
-        with autocast(self.device, self.config.precision, self.fp32_attention):
+        with autocast(self.device, self.precision, self.fp32_attention):
             prediction = module(x_t, timesteps, conditions)
         return x0_mse(prediction.float(), future)
 
@@ -404,13 +405,13 @@ class Trainer(RunDirectoryMixin, ReportingMixin):
                         len(chunk), *future.shape[1:], generator=dev, device=self.device
                     )[rows.to(self.device)]
                     x_t = self.diffusion.add_noise(future, noise, timesteps)
-                    with autocast(self.device, self.config.precision, self.fp32_attention):
+                    with autocast(self.device, self.precision, self.fp32_attention):
                         prediction = module(x_t, timesteps, conditions)
                     sums[0] += float(x0_mse(prediction.float(), future, reduction="per_sample").sum())
                     if config.null_branch and self.model.modality_names:
                         null = {HISTORY_KEY: conditions[HISTORY_KEY]}
                         null.update(self.model.null_conditions(future.shape[0]))
-                        with autocast(self.device, self.config.precision, self.fp32_attention):
+                        with autocast(self.device, self.precision, self.fp32_attention):
                             prediction = module(x_t, timesteps, null)
                         sums[1] += float(x0_mse(prediction.float(), future, reduction="per_sample").sum())
                     sums[2] += future.shape[0]
