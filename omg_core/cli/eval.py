@@ -17,7 +17,7 @@ from typing import Annotated, Any
 
 import typer
 
-from omg_core.cli.options import JsonOption, RobotOption
+from omg_core.cli.options import JsonOption, RobotOption, SamplerOption
 
 __all__ = ["eval_app", "register"]
 
@@ -138,12 +138,7 @@ def evaluate(
     steps: Annotated[
         int | None, typer.Option("--steps", min=1, max=1000, help="Denoising steps per generation (default: the sampler's).")
     ] = None,
-    sampler: Annotated[
-        str | None,
-        typer.Option(
-            "--sampler", help="NAME[-STEPS][:SPACING][@LOW-HIGH], e.g. ddim-10:official (default: the model's)."
-        ),
-    ] = None,
+    sampler: SamplerOption = None,
     samples_per_window: Annotated[
         int,
         typer.Option(

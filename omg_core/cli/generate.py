@@ -20,7 +20,7 @@ from typing import Annotated, Any
 import typer
 from typer.core import TyperCommand
 
-from omg_core.cli.options import JsonOption, RobotOption
+from omg_core.cli.options import JsonOption, RobotOption, SamplerOption
 
 def register(app: typer.Typer) -> None:
     app.command(
@@ -218,14 +218,7 @@ def generate(
     steps: Annotated[
         int | None, typer.Option("--steps", min=1, max=1000, help="Denoising steps (default: the sampler's).")
     ] = None,
-    sampler: Annotated[
-        str | None,
-        typer.Option(
-            "--sampler",
-            help="NAME[-STEPS][:SPACING][@LOW-HIGH]: ddim or dpmpp_2m, e.g. ddim-10:official, dpmpp_2m-10@0-700 "
-            "(CFG only at timesteps 0..700); default: the sampling profile's.",
-        ),
-    ] = None,
+    sampler: SamplerOption = None,
     execute_seconds: Annotated[
         float | None,
         typer.Option("--execute-seconds", min=1e-3, help="Replan after this much of each plan (default: whole plan)."),

@@ -12,7 +12,7 @@ from typing import Annotated, Any
 
 import typer
 
-from omg_core.cli.options import JsonOption, RobotOption
+from omg_core.cli.options import JsonOption, RobotOption, SamplerOption
 
 
 def register(app: typer.Typer) -> None:
@@ -62,14 +62,7 @@ def serve(
     steps: Annotated[
         int | None, typer.Option("--steps", min=1, max=1000, help="Denoising steps per plan (default: the sampler's).")
     ] = None,
-    sampler: Annotated[
-        str | None,
-        typer.Option(
-            "--sampler",
-            help="NAME[-STEPS][:SPACING][@LOW-HIGH]: ddim or dpmpp_2m, e.g. ddim-10:official, dpmpp_2m-10@0-700 "
-            "(CFG only at timesteps 0..700); default: the sampling profile's.",
-        ),
-    ] = None,
+    sampler: SamplerOption = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of a session's plan 0 (plan k: seed + k).")] = 0,
     guidance: Annotated[
         str | None, typer.Option("--guidance", help="CFG: one scale (2.5) or per-modality scales (text=3,audio=1.5).")

@@ -205,8 +205,8 @@ def _expected_official(model: OMGDenoiser, mapped: list[tuple[ModalitySpec, Offi
     for spec, keys in mapped:
         module_state = model.modality_modules[spec.name].state_dict() if spec.name in model.modality_modules else None
         if module_state is None:  # the release still holds its zero FiLM weights: take their shapes
-            placeholder = spec.build_module(spec.official_config({}, {}), model.config.hidden_dim, layers)
-            module_state = {key: torch.zeros_like(value) for key, value in placeholder.state_dict().items()}
+            shape_source = spec.build_module(spec.official_config({}, {}), model.config.hidden_dim, layers)
+            module_state = {key: torch.zeros_like(value) for key, value in shape_source.state_dict().items()}
             wanted = set(keys.expand_absent(layers))
         else:
             wanted = None
