@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import contextlib
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,7 +20,7 @@ from omg_core.serve.server import PlanServer
 from omg_core.plugins import resolve_modalities
 from omg_core.model.pretrained import save_pretrained
 
-OFFICIAL = Path(__file__).resolve().parents[2] / "shared" / "official"
+OFFICIAL = Path(os.environ.get("OMG_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "official"
 STEPS = 2  # DDIM steps of test plans: the production sampler, cheap
 
 

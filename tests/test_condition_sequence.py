@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from omg_core.runtime.condition_sequence import (
 )
 from omg_core.runtime.streaming import Timeline
 
-CASES = Path(__file__).resolve().parents[2] / "shared" / "official" / "condition_sequence"
+CASES = Path(os.environ.get("OMG_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "official" / "condition_sequence"
 
 
 def _cases(kind: str) -> list[dict]:

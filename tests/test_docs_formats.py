@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from omg_core.motion.normalizer import OFFICIAL_FEATURE_LAYOUT, Normalizer
 from omg_core.plugins import resolve_modalities
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "formats.md"
-G1_MOVES = Path(__file__).resolve().parents[2] / "shared" / "data" / "g1-moves"
+G1_MOVES = Path(os.environ.get("OMG_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data" / "g1-moves"
 
 
 @pytest.fixture(scope="module")

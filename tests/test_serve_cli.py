@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from serve_fixtures import STEPS, monkeypatch_module, serve_pipe, stand_history  # noqa: F401 (fixtures)
+from serve_fixtures import OFFICIAL, STEPS, monkeypatch_module, serve_pipe, stand_history  # noqa: F401 (fixtures)
 
 from omg_core.cli.main import main
 from omg_core.motion.io import load_motion
@@ -74,7 +74,7 @@ def test_offline_track_writes_the_plan_and_its_execution(serve_pipe, tmp_path, c
 
 
 def test_generate_with_a_condition_sequence(serve_pipe, tmp_path, capsys):
-    clip = Path(__file__).resolve().parents[2] / "shared" / "official" / "condition_sequence" / "files" / "clip.wav"
+    clip = OFFICIAL / "condition_sequence" / "files" / "clip.wav"
     out = tmp_path / "motion.npz"
     code = main([
         "generate", "--model", serve_pipe.source, "--steps", str(STEPS), "--out", str(out), "--json",

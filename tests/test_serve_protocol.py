@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import io
 import json
 import re
@@ -25,7 +26,7 @@ from omg_core.serve.protocol import (
     encode_message,
 )
 
-PROTOCOL = Path(__file__).resolve().parents[2] / "shared" / "official" / "protocol"
+PROTOCOL = Path(os.environ.get("OMG_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "official" / "protocol"
 
 
 @pytest.fixture(scope="module")

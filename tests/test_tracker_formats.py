@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import json
 from pathlib import Path
 
@@ -13,7 +14,7 @@ from omg_core.errors import ConfigError, MotionFormatError
 from omg_core.motion.io import Motion, load_motion, save_motion
 from omg_core.motion.tracker_formats import export_csv, export_holomotion, load_reference
 
-HOLOMOTION = Path(__file__).resolve().parents[2] / "shared" / "official" / "holomotion"
+HOLOMOTION = Path(os.environ.get("OMG_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "official" / "holomotion"
 
 
 def _cases() -> list[dict]:
